@@ -1,0 +1,1 @@
+"""Dataparsers for the paper's benchmarks and for any posed COLMAP scene, in the dataset's own frame."""

@@ -1,0 +1,222 @@
+"""What every ulfloc dataparser shares: frames in the dataset's own frame, undistortion, normalisation.
+
+A dataset reader returns `Frame`s (OpenCV world-to-camera poses and pixel intrinsics in the dataset's
+own frame and units) for the train and test splits, plus optional seed points. This base then
+1. undistorts (and downscales) images once with OpenCV into a cache, giving pinhole intrinsics that
+   training, landmarks and queries all use;
+2. fits nerfstudio's orientation, centring and scale on the *training* poses only, and records that
+   exact transform, so `transform_poses_to_original_space` gives back the dataset's poses;
+3. builds nerfstudio `Cameras` (OpenGL camera-to-world in the normalised frame).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import List, Literal, Optional, Tuple, Type
+
+import cv2
+import numpy as np
+import torch
+from nerfstudio.cameras import camera_utils
+from nerfstudio.cameras.cameras import Cameras, CameraType
+from nerfstudio.data.dataparsers.base_dataparser import DataParser, DataParserConfig, DataparserOutputs
+from nerfstudio.data.scene_box import SceneBox
+from nerfstudio.utils.rich_utils import CONSOLE
+
+
+class DatasetError(ValueError):
+    """Bad input data; the message names the file (and line) and the problem."""
+
+
+@dataclass
+class Frame:
+    """One posed image in the dataset's own frame. w2c: [4,4] OpenCV world-to-camera. K: [3,3]."""
+
+    name: str
+    image: Path
+    K: np.ndarray
+    width: int
+    height: int
+    w2c: np.ndarray
+    dist: Optional[np.ndarray] = None
+    """OpenCV distortion coefficients (k1, k2, p1, p2[, k3, ...]) or None for a pinhole camera."""
+    mask: Optional[Path] = None
+
+
+@dataclass
+class SceneFrames:
+    train: List[Frame]
+    test: List[Frame]
+    points_xyz: Optional[np.ndarray] = None  # [M,3] dataset frame
+    points_rgb: Optional[np.ndarray] = None  # [M,3] uint8
+
+
+def check_rotation(R: np.ndarray, where: str) -> None:
+    if not (np.allclose(R @ R.T, np.eye(3), atol=1e-4) and np.linalg.det(R) > 0):
+        raise DatasetError(f"{where}: the pose's rotation is not a rotation matrix")
+
+
+def atomic_write_image(path: Path, image: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
+    if not cv2.imwrite(str(tmp), image):
+        raise DatasetError(f"{path}: could not write the cached image")
+    os.replace(tmp, path)
+
+
+# OpenCV puts pixel centres at integer coordinates; the core convention puts them at +0.5.
+_SHIFT = np.array([[1.0, 0, 0.5], [0, 1, 0.5], [0, 0, 1]])
+
+
+def _has_distortion(dist: Optional[np.ndarray]) -> bool:
+    return dist is not None and bool(np.any(dist != 0))
+
+
+def undistorted_intrinsics(K: np.ndarray, dist: Optional[np.ndarray], width: int, height: int, downscale: int = 1):
+    """Pinhole K (and size) of an image after `undistort` (all pixels valid: alpha 0) and downscaling."""
+    if _has_distortion(dist):
+        K_cv = np.linalg.inv(_SHIFT) @ K
+        K_new, _ = cv2.getOptimalNewCameraMatrix(K_cv, dist, (width, height), 0.0, (width, height))
+        K = _SHIFT @ K_new
+    w, h = width // downscale, height // downscale
+    return np.diag([w / width, h / height, 1.0]) @ K, w, h
+
+
+def undistort(image: np.ndarray, K: np.ndarray, dist: Optional[np.ndarray], downscale: int = 1):
+    """Undistorts and downscales an image; returns it with its pinhole K (see `undistorted_intrinsics`)."""
+    height, width = image.shape[:2]
+    K_out, w, h = undistorted_intrinsics(K, dist, width, height, downscale)
+    if _has_distortion(dist):
+        K_full = np.diag([width / w, height / h, 1.0]) @ K_out
+        unshift = np.linalg.inv(_SHIFT)
+        mapx, mapy = cv2.initUndistortRectifyMap(unshift @ K, dist, None, unshift @ K_full, (width, height), cv2.CV_32FC1)
+        image = cv2.remap(image, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    if downscale > 1:
+        image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+    return image, K_out
+
+
+@dataclass
+class UlflocDataParserConfig(DataParserConfig):
+    """Options every ulfloc dataparser has."""
+
+    _target: Type = field(default_factory=lambda: UlflocDataParser)
+    data: Path = Path()
+    downscale_factor: int = 1
+    """Integer image downscale, applied once into the cache (set explicitly: nerfstudio would prompt)."""
+    train_stride: int = 1
+    """Use every n-th training image (7-Scenes has 26,000)."""
+    scale_factor: float = 1.0
+    orientation_method: Literal["pca", "up", "vertical", "none"] = "up"
+    center_method: Literal["poses", "focus", "none"] = "poses"
+    auto_scale_poses: bool = True
+    cache_dir: Optional[Path] = None
+    """Where undistorted/downscaled images go (default ~/.cache/ulfloc_ns/<hash of the data path>)."""
+
+
+class UlflocDataParser(DataParser):
+    """Base: subclasses implement `read_frames`."""
+
+    config: UlflocDataParserConfig
+
+    def read_frames(self) -> SceneFrames:
+        raise NotImplementedError
+
+    @cached_property
+    def frames(self) -> SceneFrames:
+        if not self.config.data.exists():
+            raise DatasetError(f"{self.config.data}: the data folder does not exist")
+        frames = self.read_frames()
+        frames.train = frames.train[:: self.config.train_stride]
+        if not frames.train:
+            raise DatasetError(f"{self.config.data}: no training images")
+        return frames
+
+    @property
+    def cache_root(self) -> Path:
+        if self.config.cache_dir is not None:
+            return self.config.cache_dir
+        key = hashlib.sha1(str(self.config.data.resolve()).encode()).hexdigest()[:12]
+        return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "ulfloc_ns" / key
+
+    def prepare(self, frame: Frame) -> Tuple[Path, np.ndarray, int, int]:
+        """The image file the model sees (cached when undistorted or downscaled) and its K, W, H."""
+        d = self.config.downscale_factor
+        K, w, h = undistorted_intrinsics(frame.K, frame.dist, frame.width, frame.height, d)
+        if not _has_distortion(frame.dist) and d == 1:
+            return frame.image, K, w, h
+        sig = hashlib.sha1(np.concatenate([frame.K.ravel(), [] if frame.dist is None else frame.dist, [d]]).tobytes())
+        out = self.cache_root / f"d{d}-{sig.hexdigest()[:8]}" / (frame.name + ".png")
+        if not out.exists():
+            img = cv2.imread(str(frame.image), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                raise DatasetError(f"{frame.image}: cannot read the image")
+            if img.shape[:2] != (frame.height, frame.width):
+                raise DatasetError(
+                    f"{frame.image}: image is {img.shape[1]}x{img.shape[0]}, the intrinsics say {frame.width}x{frame.height}"
+                )
+            atomic_write_image(out, undistort(img, frame.K, frame.dist, d)[0])
+        return out, K, w, h
+
+    @cached_property
+    def normalisation(self) -> Tuple[torch.Tensor, float]:
+        """(transform [3,4], scale) fitted on the training poses only."""
+        c2w = torch.from_numpy(np.stack([opencv_to_opengl_c2w(f.w2c) for f in self.frames.train])).float()
+        _, transform = camera_utils.auto_orient_and_center_poses(
+            c2w, method=self.config.orientation_method, center_method=self.config.center_method
+        )
+        oriented = transform @ c2w
+        scale = 1.0
+        if self.config.auto_scale_poses:
+            scale = float(1.0 / torch.max(torch.abs(oriented[:, :3, 3])).clamp_min(1e-12))
+        return transform, scale * self.config.scale_factor
+
+    def _generate_dataparser_outputs(self, split: str = "train", **kwargs) -> DataparserOutputs:
+        frames = self.frames.train if split == "train" else self.frames.test
+        if not frames:
+            raise DatasetError(f"{self.config.data}: the {split} split is empty")
+        transform, scale = self.normalisation
+        prepared = [self.prepare(f) for f in frames]
+        c2w = torch.from_numpy(np.stack([opencv_to_opengl_c2w(f.w2c) for f in frames])).float()
+        c2w = transform @ c2w
+        c2w[:, :3, 3] *= scale
+        Ks = np.stack([p[1] for p in prepared])
+        cameras = Cameras(
+            camera_to_worlds=c2w,
+            fx=torch.tensor(Ks[:, 0, 0], dtype=torch.float32)[:, None],
+            fy=torch.tensor(Ks[:, 1, 1], dtype=torch.float32)[:, None],
+            cx=torch.tensor(Ks[:, 0, 2], dtype=torch.float32)[:, None],
+            cy=torch.tensor(Ks[:, 1, 2], dtype=torch.float32)[:, None],
+            width=torch.tensor([p[2] for p in prepared])[:, None],
+            height=torch.tensor([p[3] for p in prepared])[:, None],
+            camera_type=CameraType.PERSPECTIVE,
+        )
+        metadata = {"names": [f.name for f in frames]}
+        pts = self.frames.points_xyz
+        if pts is not None and len(pts) > 0:
+            p = torch.from_numpy(pts).float()
+            metadata["points3D_xyz"] = scale * (p @ transform[:, :3].T + transform[:, 3])
+            metadata["points3D_rgb"] = torch.from_numpy(self.frames.points_rgb).to(torch.uint8)
+        elif split == "train":
+            CONSOLE.print(f"[yellow]{self.config.data}: no seed points; the 3DGS starts from random points")
+        masks = [f.mask for f in frames]
+        return DataparserOutputs(
+            image_filenames=[p[0] for p in prepared],
+            cameras=cameras,
+            scene_box=SceneBox(aabb=torch.tensor([[-1.0, -1, -1], [1, 1, 1]])),
+            mask_filenames=masks if all(m is not None for m in masks) else None,
+            dataparser_scale=scale,
+            dataparser_transform=transform,
+            metadata=metadata,
+        )
+
+
+def opencv_to_opengl_c2w(w2c: np.ndarray) -> np.ndarray:
+    """[4,4] OpenCV world-to-camera -> [4,4] OpenGL camera-to-world."""
+    c2w = np.linalg.inv(w2c)
+    c2w[:3, 1:3] *= -1
+    return c2w

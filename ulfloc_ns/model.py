@@ -1,0 +1,194 @@
+"""The `ulfloc` model: nerfstudio's splatfacto made device-agnostic, offline and localization-ready.
+
+Departures from `SplatfactoModel` (nerfstudio 1.1.5), and why:
+- No hard-coded `.cuda()` (seed colours, intrinsics): the model trains and renders on the CPU too.
+- Rendering goes through `ulfloc_ns.render.rasterize`: gsplat's CUDA kernels on a GPU, our torch
+  rasterizer elsewhere (`rasterizer` field or `ULFLOC_RASTERIZER`).
+- LPIPS is optional (`use_lpips`, off): torchmetrics downloads AlexNet weights to build it, and neither
+  users' offline machines nor ours can. Without it, eval reports lpips as NaN, never a fake 0.
+- Initial scales come from a torch kNN (no scikit-learn), seed colours from the dataparser's points.
+- Bilateral grid and crop-box rendering of splatfacto are not supported (not needed for localization).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, Literal, Optional, Type, Union
+
+import torch
+from gsplat.strategy import DefaultStrategy
+from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.models.splatfacto import (
+    RGB2SH,
+    SplatfactoModel,
+    SplatfactoModelConfig,
+    num_sh_bases,
+    random_quat_tensor,
+)
+from nerfstudio.utils.colors import get_color
+from pytorch_msssim import SSIM
+from torch import Tensor
+
+from .render import Backend, rasterize
+from .render.geometry import opengl_c2w_to_viewmat
+
+
+@dataclass
+class UlflocModelConfig(SplatfactoModelConfig):
+    """Splatfacto's fields, plus the rasterizer choice and optional LPIPS (see the module docstring)."""
+
+    _target: Type = field(default_factory=lambda: UlflocModel)
+    rasterizer: Backend = "auto"
+    """auto: gsplat on CUDA tensors, the torch rasterizer otherwise (ULFLOC_RASTERIZER overrides)."""
+    use_lpips: bool = False
+    """Build torchmetrics' LPIPS for eval (downloads AlexNet weights unless they are cached)."""
+    rasterize_mode: Literal["classic", "antialiased"] = "antialiased"
+    """Antialiased (as the paper's code): renders stay consistent when localization renders at another
+    resolution than training did."""
+
+
+class _NoLPIPS(torch.nn.Module):
+    """Placeholder that reports LPIPS as not computed."""
+
+    def forward(self, a: Tensor, b: Tensor) -> Tensor:
+        return torch.tensor(float("nan"))
+
+
+def knn_mean_distance(x: Tensor, k: int = 3, chunk: int = 4096) -> Tensor:
+    """[N,3] points -> [N] mean distance to their k nearest other points (chunked, exact)."""
+    out = []
+    for i in range(0, len(x), chunk):
+        d = torch.cdist(x[i : i + chunk], x)
+        out.append(d.topk(k + 1, largest=False).values[:, 1:].mean(-1))
+    return torch.cat(out)
+
+
+class UlflocModel(SplatfactoModel):
+    config: UlflocModelConfig
+
+    def populate_modules(self) -> None:
+        seed = self.seed_points
+        if seed is not None and not self.config.random_init and len(seed[0]) > 0:
+            means = seed[0].float()
+            rgb = seed[1].float() / 255.0 if len(seed[1]) == len(means) else torch.rand(len(means), 3)
+        else:
+            means = (torch.rand(self.config.num_random, 3) - 0.5) * self.config.random_scale
+            rgb = torch.rand(len(means), 3)
+        n = len(means)
+        dim_sh = num_sh_bases(self.config.sh_degree)
+        features_dc = RGB2SH(rgb) if self.config.sh_degree > 0 else torch.logit(rgb, eps=1e-10)
+        self.gauss_params = torch.nn.ParameterDict(
+            {
+                "means": torch.nn.Parameter(means),
+                "scales": torch.nn.Parameter(torch.log(knn_mean_distance(means).clamp_min(1e-7))[:, None].repeat(1, 3)),
+                "quats": torch.nn.Parameter(random_quat_tensor(n)),
+                "features_dc": torch.nn.Parameter(features_dc),
+                "features_rest": torch.nn.Parameter(torch.zeros(n, dim_sh - 1, 3)),
+                "opacities": torch.nn.Parameter(torch.logit(0.1 * torch.ones(n, 1))),
+            }
+        )
+        self.camera_optimizer = self.config.camera_optimizer.setup(num_cameras=self.num_train_data, device="cpu")
+
+        from torchmetrics.image import PeakSignalNoiseRatio
+
+        self.psnr = PeakSignalNoiseRatio(data_range=1.0)
+        self.ssim = SSIM(data_range=1.0, size_average=True, channel=3)
+        if self.config.use_lpips:
+            from torchmetrics.image.lpip import LearnedPerceptualImagePatchSimilarity
+
+            self.lpips = LearnedPerceptualImagePatchSimilarity(normalize=True)
+        else:
+            self.lpips = _NoLPIPS()
+        self.step = 0
+        self.crop_box = None
+        if self.config.use_bilateral_grid:
+            raise ValueError("ulfloc does not support use_bilateral_grid")
+        # Eval background of splatfacto when training on random backgrounds (viser's colour).
+        bg = self.config.background_color
+        self.background_color = torch.tensor([0.1490, 0.1647, 0.2157]) if bg == "random" else get_color(bg)
+        self.strategy = DefaultStrategy(
+            prune_opa=self.config.cull_alpha_thresh,
+            grow_grad2d=self.config.densify_grad_thresh,
+            grow_scale3d=self.config.densify_size_thresh,
+            grow_scale2d=self.config.split_screen_size,
+            prune_scale3d=self.config.cull_scale_thresh,
+            prune_scale2d=self.config.cull_screen_size,
+            refine_scale2d_stop_iter=self.config.stop_screen_size_at,
+            refine_start_iter=self.config.warmup_length,
+            refine_stop_iter=self.config.stop_split_at,
+            reset_every=self.config.reset_alpha_every * self.config.refine_every,
+            refine_every=self.config.refine_every,
+            pause_refine_after_reset=self.num_train_data + self.config.refine_every,
+            absgrad=self.config.use_absgrad,
+            revised_opacity=False,
+            verbose=True,
+        )
+        self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
+
+    def render(
+        self,
+        viewmats: Tensor,
+        Ks: Tensor,
+        width: int,
+        height: int,
+        render_mode: Literal["RGB", "RGB+ED"] = "RGB+ED",
+        sh_degree: Optional[int] = None,
+    ):
+        """Rasterizes all Gaussians (no background added).
+
+        Args:
+            viewmats: [C,4,4] OpenCV world-to-camera in the model's (nerfstudio) frame. Ks: [C,3,3].
+        Returns:
+            render [C,H,W,3 or 4] (RGB, then expected z-depth), alpha [C,H,W,1], meta.
+        """
+        colors = torch.cat([self.features_dc[:, None, :], self.features_rest], dim=1)
+        if self.config.sh_degree > 0:
+            sh = self.config.sh_degree if sh_degree is None else sh_degree
+        else:
+            colors, sh = torch.sigmoid(colors).squeeze(1), None
+        return rasterize(
+            means=self.means,
+            quats=self.quats,
+            scales=torch.exp(self.scales),
+            opacities=torch.sigmoid(self.opacities).squeeze(-1),
+            colors=colors,
+            viewmats=viewmats,
+            Ks=Ks,
+            width=width,
+            height=height,
+            packed=False,
+            near_plane=0.01,
+            far_plane=1e10,
+            render_mode=render_mode,
+            sh_degree=sh,
+            sparse_grad=False,
+            absgrad=self.strategy.absgrad,
+            rasterize_mode=self.config.rasterize_mode,
+            backend=self.config.rasterizer,
+        )
+
+    def get_outputs(self, camera: Cameras) -> Dict[str, Union[Tensor, None]]:
+        if self.training:
+            assert camera.shape[0] == 1, "Only one camera at a time"
+            c2w = self.camera_optimizer.apply_to_camera(camera)
+        else:
+            c2w = camera.camera_to_worlds
+        scale = self._get_downscale_factor()
+        camera.rescale_output_resolution(1 / scale)
+        K = camera.get_intrinsics_matrices().to(self.device)
+        W, H = int(camera.width.item()), int(camera.height.item())
+        camera.rescale_output_resolution(scale)
+        self.last_size = (H, W)
+        render_mode = "RGB+ED" if self.config.output_depth_during_training or not self.training else "RGB"
+        sh = min(self.step // self.config.sh_degree_interval, self.config.sh_degree)
+        render, alpha, self.info = self.render(opengl_c2w_to_viewmat(c2w), K, W, H, render_mode, sh)
+        if self.training:
+            self.strategy.step_pre_backward(self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info)
+        background = self._get_background_color()
+        rgb = torch.clamp(render[..., :3] + (1 - alpha) * background, 0.0, 1.0)
+        depth = None
+        if render_mode == "RGB+ED":
+            depth = torch.where(alpha > 0, render[..., 3:4], render[..., 3:4].detach().max()).squeeze(0)
+        if not self.training:
+            background = background.expand(H, W, 3)
+        return {"rgb": rgb.squeeze(0), "depth": depth, "accumulation": alpha.squeeze(0), "background": background}

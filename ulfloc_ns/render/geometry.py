@@ -1,0 +1,92 @@
+"""Camera geometry in the core convention: OpenCV world-to-camera viewmats, pixel K, pixel centres at +0.5."""
+
+from __future__ import annotations
+
+from typing import Tuple
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+# nerfstudio cameras are OpenGL (x right, y up, looking along -z); the core is OpenCV (y down, z forward).
+_GL_TO_CV = np.diag([1.0, -1.0, -1.0])
+
+
+def opengl_c2w_to_viewmat(c2w: Tensor) -> Tensor:
+    """[...,3,4] OpenGL camera-to-world -> [...,4,4] OpenCV world-to-camera."""
+    R = c2w[..., :3, :3] * c2w.new_tensor([1.0, -1.0, -1.0])
+    t = c2w[..., :3, 3:4]
+    view = torch.zeros(c2w.shape[:-2] + (4, 4), dtype=c2w.dtype, device=c2w.device)
+    view[..., :3, :3] = R.transpose(-1, -2)
+    view[..., :3, 3:4] = -R.transpose(-1, -2) @ t
+    view[..., 3, 3] = 1.0
+    return view
+
+
+def viewmat_to_opengl_c2w(viewmat: Tensor) -> Tensor:
+    """[...,4,4] OpenCV world-to-camera -> [...,3,4] OpenGL camera-to-world."""
+    c2w = torch.linalg.inv(viewmat)[..., :3, :]
+    return torch.cat([c2w[..., :, :1], -c2w[..., :, 1:3], c2w[..., :, 3:]], dim=-1)
+
+
+def qvec_to_rotmat(q: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) -> 3x3 rotation matrix."""
+    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
+    """3x3 rotation matrix -> unit quaternion (w, x, y, z) with w >= 0."""
+    R = np.asarray(R, dtype=np.float64)
+    K = np.array(
+        [
+            [R[0, 0] - R[1, 1] - R[2, 2], 0, 0, 0],
+            [R[1, 0] + R[0, 1], R[1, 1] - R[0, 0] - R[2, 2], 0, 0],
+            [R[2, 0] + R[0, 2], R[2, 1] + R[1, 2], R[2, 2] - R[0, 0] - R[1, 1], 0],
+            [R[1, 2] - R[2, 1], R[2, 0] - R[0, 2], R[0, 1] - R[1, 0], R[0, 0] + R[1, 1] + R[2, 2]],
+        ]
+    ) / 3.0
+    vals, vecs = np.linalg.eigh(K)
+    q = vecs[[3, 0, 1, 2], np.argmax(vals)]
+    return q if q[0] >= 0 else -q
+
+
+def project_points(points: Tensor, viewmats: Tensor, Ks: Tensor) -> Tuple[Tensor, Tensor]:
+    """Pinhole projection of world points.
+
+    Args:
+        points: [N,3] world points. viewmats: [C,4,4] OpenCV w2c. Ks: [C,3,3].
+    Returns:
+        uv [C,N,2] continuous pixel coordinates and z [C,N] camera depth.
+    """
+    cam = torch.einsum("cij,nj->cni", viewmats[:, :3, :3], points) + viewmats[:, None, :3, 3]
+    z = cam[..., 2]
+    uv = torch.einsum("cij,cnj->cni", Ks[:, :2, :3], cam) / z.clamp(min=1e-8)[..., None]
+    return uv, z
+
+
+def sample_map(fmap: Tensor, uv: Tensor, stride: float) -> Tensor:
+    """Bilinear read of a [D,h,w] map at continuous full-resolution pixel coordinates.
+
+    Args:
+        fmap: [D,h,w] map at 1/stride of the image. uv: [N,2] pixel coordinates (centres at +0.5).
+    Returns:
+        [N,D] values, zeros outside the map.
+    """
+    h, w = fmap.shape[-2:]
+    grid = torch.stack([uv[:, 0] / (stride * w), uv[:, 1] / (stride * h)], dim=-1) * 2 - 1
+    out = F.grid_sample(fmap[None], grid[None, None].to(fmap.dtype), mode="bilinear", align_corners=False)
+    return out[0, :, 0].T
+
+
+def scale_intrinsics(K: Tensor, sx: float, sy: float) -> Tensor:
+    """Intrinsics of the same camera after resizing the image by (sx, sy); pixel centres stay at +0.5."""
+    S = K.new_tensor([[sx, 0, 0], [0, sy, 0], [0, 0, 1.0]])
+    return S @ K

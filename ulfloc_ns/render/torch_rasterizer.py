@@ -1,0 +1,215 @@
+"""Pure-PyTorch stand-in for `gsplat.rasterization` (pinhole, unpacked), for CPU machines and tests.
+
+Projection and spherical harmonics are gsplat's own pure-torch helpers, so `meta` (notably `radii`, [C,N]
+in gsplat 1.4 and [C,N,2] in 1.5) has the installed gsplat's layout and its DefaultStrategy densifies
+with it. Compositing is tiled like gsplat's CUDA kernel: each 16x16 tile composites only the Gaussians
+whose 3-sigma box touches it, front to back, with the kernel's constants (alpha <= 0.999, skip
+alpha < 1/255, stop before transmittance would fall to 1e-4). Everything is differentiable through
+autograd. Memory is bounded by processing tiles in chunks.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Dict, Literal, Optional, Tuple
+
+import torch
+from gsplat.cuda._torch_impl import _fully_fused_projection, _quat_scale_to_covar_preci, _spherical_harmonics
+from torch import Tensor
+
+RenderMode = Literal["RGB", "D", "ED", "RGB+D", "RGB+ED"]
+
+ALPHA_MIN = 1.0 / 255.0
+ALPHA_MAX = 0.999
+T_MIN = 1e-4
+
+
+def _tile_intersections(
+    means2d: Tensor, radii: Tensor, width: int, height: int, tile_size: int
+) -> Tuple[Tensor, Tensor, int, int]:
+    """Lists (tile, gaussian) pairs, with each tile's Gaussians in the order given (pre-sorted by depth).
+
+    Args:
+        means2d: [N,2] pixel centres of the visible Gaussians.
+        radii: [N,2] pixel half-extents (x, y), > 0.
+    Returns:
+        tile_ids [M], gauss_ids [M] sorted by tile then input order, and the tile grid size (tw, th).
+    """
+    tw, th = math.ceil(width / tile_size), math.ceil(height / tile_size)
+    x0 = ((means2d[:, 0] - radii[:, 0]) / tile_size).floor().clamp(0, tw - 1).long()
+    x1 = ((means2d[:, 0] + radii[:, 0]) / tile_size).floor().clamp(0, tw - 1).long()
+    y0 = ((means2d[:, 1] - radii[:, 1]) / tile_size).floor().clamp(0, th - 1).long()
+    y1 = ((means2d[:, 1] + radii[:, 1]) / tile_size).floor().clamp(0, th - 1).long()
+    nx, ny = x1 - x0 + 1, y1 - y0 + 1
+    counts = nx * ny
+    gauss_ids = torch.repeat_interleave(torch.arange(len(counts), device=counts.device), counts)
+    # Position of each pair inside its Gaussian's box, decoded into (dx, dy).
+    starts = torch.cumsum(counts, 0) - counts
+    local = torch.arange(int(counts.sum()), device=counts.device) - starts[gauss_ids]
+    dx, dy = local % nx[gauss_ids], local // nx[gauss_ids]
+    tile_ids = (y0[gauss_ids] + dy) * tw + x0[gauss_ids] + dx
+    # Stable sort by tile keeps the depth order within a tile.
+    order = torch.sort(tile_ids, stable=True).indices
+    return tile_ids[order], gauss_ids[order], tw, th
+
+
+def _composite_one_camera(
+    means2d: Tensor,
+    conics: Tensor,
+    opacities: Tensor,
+    features: Tensor,
+    depth_order: Tensor,
+    radii: Tensor,
+    width: int,
+    height: int,
+    tile_size: int,
+    max_pairs: int,
+) -> Tuple[Tensor, Tensor]:
+    """Front-to-back alpha compositing of one camera's visible Gaussians.
+
+    Args:
+        means2d [N,2], conics [N,3], opacities [N], features [N,D]: visible Gaussians.
+        depth_order: [N] indices sorting the Gaussians front to back.
+        radii: [N,2] pixel half-extents.
+    Returns:
+        image [H,W,D] (sum of weights x features) and alpha [H,W,1].
+    """
+    D = features.shape[-1]
+    device, dtype = features.device, features.dtype
+    tile_ids, local_ids, tw, th = _tile_intersections(
+        means2d[depth_order], radii[depth_order], width, height, tile_size
+    )
+    gauss_ids = depth_order[local_ids]
+    n_tiles, P = tw * th, tile_size * tile_size
+    per_tile = torch.bincount(tile_ids, minlength=n_tiles)
+    tile_start = torch.cumsum(per_tile, 0) - per_tile
+    # Pixel centres of every tile: [n_tiles, P, 2].
+    offs = torch.arange(tile_size, device=device, dtype=dtype) + 0.5
+    oy, ox = torch.meshgrid(offs, offs, indexing="ij")
+    tx = (torch.arange(n_tiles, device=device) % tw).to(dtype) * tile_size
+    ty = (torch.arange(n_tiles, device=device) // tw).to(dtype) * tile_size
+    pix = torch.stack([tx[:, None] + ox.reshape(1, -1), ty[:, None] + oy.reshape(1, -1)], dim=-1)
+
+    out_img = features.new_zeros(n_tiles, P, D)
+    out_alpha = features.new_zeros(n_tiles, P)
+    tile_order = torch.argsort(per_tile, descending=True)
+    i = 0
+    while i < n_tiles:
+        # Chunk tiles so that chunk_tiles x max_gaussians_per_tile x P stays under max_pairs.
+        k_max = int(per_tile[tile_order[i]])
+        if k_max == 0:
+            break
+        n_chunk = max(1, min(n_tiles - i, max_pairs // (k_max * P)))
+        tiles = tile_order[i : i + n_chunk]
+        i += n_chunk
+        k = torch.arange(k_max, device=device)
+        valid = k[None, :] < per_tile[tiles, None]  # [T,K]
+        idx = (tile_start[tiles, None] + k[None, :]).clamp(max=max(len(gauss_ids) - 1, 0))
+        g = gauss_ids[idx]  # [T,K]
+        d = pix[tiles][:, None, :, :] - means2d[g][:, :, None, :]  # [T,K,P,2]
+        c = conics[g][:, :, None, :]
+        sigma = 0.5 * (c[..., 0] * d[..., 0] ** 2 + c[..., 2] * d[..., 1] ** 2) + c[..., 1] * d[..., 0] * d[..., 1]
+        alpha = torch.clamp_max(opacities[g][:, :, None] * torch.exp(-sigma), ALPHA_MAX)
+        keep = valid[:, :, None] & (sigma >= 0) & (alpha >= ALPHA_MIN)
+        alpha = torch.where(keep, alpha, torch.zeros_like(alpha))
+        trans_incl = torch.cumprod(1.0 - alpha, dim=1)  # [T,K,P]
+        trans_excl = torch.cat([torch.ones_like(trans_incl[:, :1]), trans_incl[:, :-1]], dim=1)
+        # The kernel stops before the Gaussian that would take transmittance to T_MIN or below.
+        weights = alpha * trans_excl * (trans_incl > T_MIN).to(dtype)
+        out_img[tiles] = torch.einsum("tkp,tkd->tpd", weights, features[g])
+        out_alpha[tiles] = weights.sum(dim=1)
+
+    def untile(x: Tensor) -> Tensor:
+        x = x.reshape(th, tw, tile_size, tile_size, -1).permute(0, 2, 1, 3, 4)
+        return x.reshape(th * tile_size, tw * tile_size, -1)[:height, :width]
+
+    return untile(out_img), untile(out_alpha)
+
+
+def rasterization(
+    means: Tensor,
+    quats: Tensor,
+    scales: Tensor,
+    opacities: Tensor,
+    colors: Tensor,
+    viewmats: Tensor,
+    Ks: Tensor,
+    width: int,
+    height: int,
+    near_plane: float = 0.01,
+    far_plane: float = 1e10,
+    eps2d: float = 0.3,
+    sh_degree: Optional[int] = None,
+    packed: bool = False,
+    tile_size: int = 16,
+    backgrounds: Optional[Tensor] = None,
+    render_mode: RenderMode = "RGB",
+    absgrad: bool = False,
+    rasterize_mode: Literal["classic", "antialiased"] = "classic",
+    max_pairs: int = 1 << 23,
+    **_unused: object,
+) -> Tuple[Tensor, Tensor, Dict]:
+    """Renders Gaussians like `gsplat.rasterization` (pinhole camera, `packed=False` semantics).
+
+    Args:
+        means [N,3], quats [N,4] (wxyz, any norm), scales [N,3], opacities [N]: activated parameters.
+        colors: [N,D] features (sh_degree None) or [N,K,3] SH coefficients.
+        viewmats: [C,4,4] OpenCV world-to-camera. Ks: [C,3,3] pixel intrinsics, pixel centres at +0.5.
+        backgrounds: [C,D] added to the colour channels where the image is not opaque.
+        absgrad: attach `means2d.absgrad`. Autograd gives the summed gradient, not gsplat's sum of
+            per-pixel absolute values, so this is |grad| (documented approximation for CPU training).
+        max_pairs: bound on (Gaussian, pixel) pairs held at once; memory grows linearly with it.
+    Returns:
+        render [C,H,W,X], alphas [C,H,W,1], meta with gsplat's keys (means2d retains its grad).
+    """
+    C = viewmats.shape[0]
+    covars, _ = _quat_scale_to_covar_preci(quats, scales, compute_covar=True, compute_preci=False)
+    radii, means2d, depths, conics, compensations = _fully_fused_projection(
+        means, covars, viewmats, Ks, width, height, eps2d=eps2d, near_plane=near_plane,
+        far_plane=far_plane, calc_compensations=rasterize_mode == "antialiased",
+    )
+    opac = opacities[None].expand(C, -1)
+    if compensations is not None:
+        opac = opac * compensations
+    visible = radii > 0 if radii.dim() == 2 else (radii > 0).all(dim=-1)  # [C,N]
+
+    if sh_degree is None:
+        feats = colors[None].expand(C, *colors.shape)
+    else:
+        campos = torch.inverse(viewmats)[:, :3, 3]
+        dirs = means[None] - campos[:, None]
+        feats = _spherical_harmonics(sh_degree, dirs, colors[None].expand(C, *colors.shape))
+        feats = torch.clamp_min(feats + 0.5, 0.0)
+    if render_mode in ("RGB+D", "RGB+ED"):
+        feats = torch.cat([feats, depths[..., None]], dim=-1)
+    elif render_mode in ("D", "ED"):
+        feats = depths[..., None]
+
+    renders, alphas = [], []
+    for c in range(C):
+        ids = torch.nonzero(visible[c]).squeeze(-1)
+        r_xy = radii[c, ids] if radii.dim() == 3 else radii[c, ids, None].expand(-1, 2)
+        order = torch.argsort(depths[c, ids].detach())
+        img, alpha = _composite_one_camera(
+            means2d[c, ids], conics[c, ids], opac[c, ids], feats[c, ids], order, r_xy.to(means2d.dtype),
+            width, height, tile_size, max_pairs,
+        )
+        renders.append(img)
+        alphas.append(alpha)
+    render, alpha = torch.stack(renders), torch.stack(alphas)
+
+    if backgrounds is not None and render_mode not in ("D", "ED"):
+        n_rgb = backgrounds.shape[-1]
+        bg = backgrounds[:, None, None, :] * (1.0 - alpha)
+        render = torch.cat([render[..., :n_rgb] + bg, render[..., n_rgb:]], dim=-1)
+    if render_mode in ("ED", "RGB+ED"):
+        render = torch.cat([render[..., :-1], render[..., -1:] / alpha.clamp(min=1e-10)], dim=-1)
+
+    if absgrad and means2d.requires_grad:
+        means2d.register_hook(lambda g: setattr(means2d, "absgrad", g.abs()))
+    meta = {
+        "batch_ids": None, "camera_ids": None, "gaussian_ids": None, "radii": radii, "means2d": means2d,
+        "depths": depths, "conics": conics, "opacities": opac, "width": width, "height": height,
+        "tile_size": tile_size, "n_batches": 1, "n_cameras": C,
+    }
+    return render, alpha, meta
