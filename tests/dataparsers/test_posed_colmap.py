@@ -1,0 +1,61 @@
+"""posed-colmap-data on the synthetic scene: splits, intrinsics, frame round trip, seeds, errors."""
+
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from ulfloc_ns.dataparsers.base import DatasetError
+from ulfloc_ns.dataparsers.posed_colmap import PosedColmapDataParserConfig
+
+
+def parse(root, split, **kw):
+    return PosedColmapDataParserConfig(data=root, **kw).setup().get_dataparser_outputs(split=split)
+
+
+def test_splits_intrinsics_and_round_trip(synthetic_root, synthetic_scene):
+    train, test = parse(synthetic_root, "train"), parse(synthetic_root, "test")
+    n_test = len(synthetic_scene.test_ids)
+    assert len(test.image_filenames) == n_test
+    assert len(train.image_filenames) == len(synthetic_scene.names) - n_test
+    K = synthetic_scene.K
+    assert torch.allclose(test.cameras.cx[0], K[0, 2]) and torch.allclose(test.cameras.fy[0], K[1, 1])
+    # Poses come back in the dataset's frame, for both splits.
+    for outputs in (train, test):
+        back = outputs.transform_poses_to_original_space(outputs.cameras.camera_to_worlds, "opencv")
+        ids = [synthetic_scene.names.index(n) for n in outputs.metadata["names"]]
+        gt = torch.linalg.inv(synthetic_scene.viewmats[ids].double())[:, :3]
+        assert (back.double() - gt).abs().max() < 1e-5
+    # The normalisation is fitted on training poses only, and brings them within [-1, 1].
+    assert train.cameras.camera_to_worlds[:, :3, 3].abs().max() <= 1.0 + 1e-6
+    assert torch.equal(train.dataparser_transform, test.dataparser_transform)
+    assert train.metadata["points3D_xyz"].shape == (10000, 3)
+
+
+def test_missing_and_corrupt_inputs_name_the_file(synthetic_root, tmp_path):
+    with pytest.raises(DatasetError, match="does not exist"):
+        parse(tmp_path / "nowhere", "train")
+    bad = tmp_path / "bad"
+    shutil.copytree(synthetic_root, bad)
+    (bad / "list_test.txt").write_text("frame_0000.png\nnot_there.png\n")
+    with pytest.raises(DatasetError, match=r"list_test.txt:2: .*not_there.png"):
+        parse(bad, "train")
+    (bad / "list_test.txt").write_text("frame_0000.png\n")
+    (bad / "sparse" / "0" / "images.txt").write_text("1 1 0 0 0 0 0 garbage\n")
+    with pytest.raises(DatasetError, match="images.txt|sparse/0"):
+        parse(bad, "train")
+
+
+def test_distorted_camera_is_undistorted_once_for_all_splits(synthetic_root, synthetic_scene, tmp_path):
+    root = tmp_path / "distorted"
+    shutil.copytree(synthetic_root, root)
+    K = synthetic_scene.K.numpy().astype(np.float64)
+    dist = np.array([0.05, -0.02, 0.001, -0.001])
+    cams = root / "sparse" / "0" / "cameras.txt"
+    w, h = synthetic_scene.width, synthetic_scene.height
+    cams.write_text(f"1 OPENCV {w} {h} {K[0,0]} {K[1,1]} {K[0,2]} {K[1,2]} {' '.join(map(str, dist))}\n")
+    train, test = parse(root, "train", cache_dir=tmp_path / "cache"), parse(root, "test", cache_dir=tmp_path / "cache")
+    assert torch.equal(train.cameras.fx[0], test.cameras.fx[0]) and torch.equal(train.cameras.cx[0], test.cameras.cx[0])
+    assert all(str(p).startswith(str(tmp_path / "cache")) for p in train.image_filenames + test.image_filenames)
+    assert not torch.isclose(train.cameras.fx[0, 0], torch.tensor(K[0, 0], dtype=torch.float32))

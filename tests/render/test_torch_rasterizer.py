@@ -1,0 +1,111 @@
+"""The torch rasterizer against a naive dense compositor, and its gsplat-shaped meta."""
+
+import gsplat
+import pytest
+import torch
+from gsplat.cuda._torch_impl import _fully_fused_projection, _quat_scale_to_covar_preci
+
+from ulfloc_ns.render import rasterize
+from ulfloc_ns.render.torch_rasterizer import ALPHA_MAX, ALPHA_MIN, T_MIN, rasterization
+
+
+def random_scene(n=300, seed=0, dtype=torch.float32):
+    g = torch.Generator().manual_seed(seed)
+    means = (torch.randn(n, 3, generator=g) * 0.6 + torch.tensor([0.0, 0.0, 3.0])).to(dtype)
+    quats = torch.randn(n, 4, generator=g).to(dtype)
+    scales = (torch.rand(n, 3, generator=g) * 0.08 + 0.02).to(dtype)
+    opac = (torch.rand(n, generator=g) * 0.9 + 0.05).to(dtype)
+    colors = torch.rand(n, 3, generator=g).to(dtype)
+    viewmats = torch.eye(4, dtype=dtype)[None]
+    Ks = torch.tensor([[[60.0, 0, 33.0], [0, 60.0, 23.0], [0, 0, 1]]], dtype=dtype)
+    return means, quats, scales, opac, colors, viewmats, Ks
+
+
+def dense_reference(means, quats, scales, opac, colors, viewmats, Ks, W, H):
+    """Every pixel composites every Gaussian, front to back, with the kernel's constants."""
+    covars, _ = _quat_scale_to_covar_preci(quats, scales, True, False)
+    radii, m2d, depths, conics, _ = _fully_fused_projection(means, covars, viewmats, Ks, W, H)
+    vis = (radii[0] > 0).all(-1)
+    order = torch.argsort(depths[0][vis])
+    m2d, conics, o, c = m2d[0][vis][order], conics[0][vis][order], opac[vis][order], colors[vis][order]
+    ys, xs = torch.meshgrid(torch.arange(H) + 0.5, torch.arange(W) + 0.5, indexing="ij")
+    d = torch.stack([xs, ys], -1).reshape(-1, 1, 2).to(m2d.dtype) - m2d[None]
+    sigma = 0.5 * (conics[:, 0] * d[..., 0] ** 2 + conics[:, 2] * d[..., 1] ** 2) + conics[:, 1] * d[..., 0] * d[..., 1]
+    alpha = (o * torch.exp(-sigma)).clamp(max=ALPHA_MAX)
+    alpha = torch.where((sigma >= 0) & (alpha >= ALPHA_MIN), alpha, torch.zeros_like(alpha))
+    img = torch.zeros(H * W, 3, dtype=m2d.dtype)
+    T = torch.ones(H * W, dtype=m2d.dtype)
+    for k in range(len(o)):
+        nxt = T * (1 - alpha[:, k])
+        on = nxt > T_MIN
+        img += (on * alpha[:, k] * T)[:, None] * c[k]
+        T = torch.where(on, nxt, torch.zeros_like(T))  # a pixel that stopped stays stopped
+    return img.reshape(H, W, 3)
+
+
+def test_matches_dense_reference():
+    scene = random_scene()
+    out, alpha, _ = rasterization(*scene, 66, 46)
+    ref = dense_reference(*scene, 66, 46)
+    assert (out[0] - ref).abs().max() < 1e-5
+
+
+def test_independent_of_tile_size_and_chunking():
+    scene = random_scene(n=2000, seed=1)
+    a, _, _ = rasterization(*scene, 66, 46, render_mode="RGB+ED")
+    b, _, _ = rasterization(*scene, 66, 46, render_mode="RGB+ED", tile_size=8, max_pairs=5000)
+    assert (a - b).abs().max() < 1e-5
+
+
+def test_expected_depth_and_background():
+    # One large opaque disc facing the camera at z = 2: ED is 2 where covered, background elsewhere.
+    means = torch.tensor([[0.0, 0.0, 2.0]])
+    quats = torch.tensor([[1.0, 0, 0, 0]])
+    scales = torch.tensor([[0.2, 0.2, 1e-3]])
+    opac = torch.tensor([0.99])
+    colors = torch.tensor([[1.0, 0.0, 0.0]])
+    Ks = torch.tensor([[[50.0, 0, 32.0], [0, 50.0, 32.0], [0, 0, 1]]])
+    bg = torch.tensor([[0.0, 0.0, 1.0]])
+    out, alpha, _ = rasterization(means, quats, scales, opac, colors, torch.eye(4)[None], Ks, 64, 64,
+                                  render_mode="RGB+ED", backgrounds=bg)
+    centre, corner = out[0, 32, 32], out[0, 0, 0]
+    assert torch.allclose(centre[3], torch.tensor(2.0), atol=1e-5)
+    assert centre[0] > 0.9 and corner[2] > 0.99 and alpha[0, 0, 0, 0] < 1e-3
+
+
+def test_gradients_match_finite_differences():
+    scene = list(random_scene(n=40, seed=2, dtype=torch.float64))
+    means = scene[0].clone().requires_grad_(True)
+    w = torch.rand(1, 46, 66, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+
+    def loss(m):
+        return (rasterization(m, *scene[1:], 66, 46)[0] * w).sum()
+
+    loss(means).backward()
+    eps = 1e-6
+    for i, j in [(0, 0), (5, 1), (17, 2)]:
+        mp, mm = scene[0].clone(), scene[0].clone()
+        mp[i, j] += eps
+        mm[i, j] -= eps
+        fd = (loss(mp) - loss(mm)) / (2 * eps)
+        assert torch.isclose(means.grad[i, j], fd, rtol=1e-3, atol=1e-6), (i, j, means.grad[i, j], fd)
+
+
+def test_meta_has_installed_gsplat_layout_and_retains_grad():
+    scene = random_scene()
+    means = scene[0].clone().requires_grad_(True)
+    out, _, meta = rasterization(means, *scene[1:], 66, 46)
+    meta["means2d"].retain_grad()
+    out.sum().backward()
+    assert meta["means2d"].grad.shape == (1, 300, 2)
+    expected = (1, 300, 2) if gsplat.__version__ >= "1.5" else (1, 300)
+    assert tuple(meta["radii"].shape) == expected
+    assert meta["width"] == 66 and meta["height"] == 46 and meta["n_cameras"] == 1
+
+
+def test_cpu_calls_never_reach_gsplat_cuda():
+    scene = random_scene(n=10)
+    with pytest.raises(RuntimeError, match="CUDA backend"):
+        gsplat.rasterization(*scene, 66, 46)
+    out, _, _ = rasterize(*scene, 66, 46)  # auto -> torch on CPU tensors
+    assert out.shape == (1, 46, 66, 3)

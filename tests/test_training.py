@@ -1,0 +1,35 @@
+"""Training `ulfloc` on the CPU through nerfstudio's real Trainer, and reloading the run."""
+
+import json
+
+import numpy as np
+import torch
+
+from ulfloc_ns.evaluation.render_metrics import split_psnr
+from ulfloc_ns.loading import load_map
+
+
+def test_training_improves_and_writes_run(trained):
+    trainer, config_path, psnr_before = trained
+    run = config_path.parent
+    assert config_path.is_file()
+    assert (run / "dataparser_transforms.json").is_file()
+    assert json.loads((run / "dataparser_transforms.json").read_text())["scale"] > 0
+    assert list((run / "nerfstudio_models").glob("step-*.ckpt"))
+    psnr_after = split_psnr(trainer.pipeline, "test")
+    assert psnr_after > psnr_before + 3.0, (psnr_before, psnr_after)
+    assert psnr_after > 17.0, psnr_after
+
+
+def test_reloaded_map_renders_like_the_trained_one(trained):
+    trainer, config_path, _ = trained
+    loaded = load_map(config_path, device="cpu")
+    test = loaded.split_outputs("test")
+    trainer.pipeline.eval()
+    with torch.no_grad():
+        a = trainer.pipeline.model.get_outputs_for_camera(test.cameras[:1])["rgb"]
+        b = loaded.model.get_outputs_for_camera(test.cameras[:1])["rgb"]
+    trainer.pipeline.train()
+    assert loaded.model.num_points == trainer.pipeline.model.num_points
+    assert torch.allclose(a, b, atol=1e-5)
+    assert np.isclose(float(loaded.model.means.sum()), float(trainer.pipeline.model.means.sum()))

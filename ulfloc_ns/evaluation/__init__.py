@@ -1,0 +1,1 @@
+"""Pose errors, recalls, pose files and plots."""

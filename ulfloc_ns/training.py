@@ -1,0 +1,58 @@
+"""Programmatic training of an `ulfloc` map (tests, the demo, benchmarks); `ns-train ulfloc` is the CLI."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import torch
+from nerfstudio.engine.trainer import Trainer, TrainerConfig
+
+from .dataparsers.base import UlflocDataParserConfig
+from .method_configs import ulfloc_trainer_config
+
+
+def make_config(
+    dataparser: UlflocDataParserConfig,
+    output_dir: Path,
+    max_steps: int = 30000,
+    device: Optional[str] = None,
+    experiment_name: str = "ulfloc",
+) -> TrainerConfig:
+    """The `ulfloc` config for a headless run. On the CPU it trains at full resolution from the start
+    (the small images CPU runs use need no coarse-to-fine schedule) and without absgrad (CUDA-only)."""
+    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    cfg = ulfloc_trainer_config()
+    cfg.experiment_name = experiment_name
+    cfg.output_dir = Path(output_dir)
+    cfg.max_num_iterations = max_steps
+    cfg.steps_per_save = max_steps
+    cfg.steps_per_eval_image = cfg.steps_per_eval_all_images = cfg.steps_per_eval_batch = max_steps + 1
+    cfg.vis = "tensorboard"
+    cfg.viewer.quit_on_train_completion = True
+    cfg.machine.device_type = "cuda" if device.startswith("cuda") else "cpu"
+    cfg.pipeline.datamanager.dataparser = dataparser
+    cfg.pipeline.datamanager.data = dataparser.data
+    model = cfg.pipeline.model
+    if cfg.machine.device_type == "cpu":
+        model.use_absgrad = False
+        model.num_downscales = 0
+    for opt in ("means", "camera_opt"):
+        cfg.optimizers[opt]["scheduler"].max_steps = max_steps
+    return cfg
+
+
+def setup_trainer(config: TrainerConfig) -> Trainer:
+    """Writes config.yml and returns a ready Trainer (call `.train()`); the run lives in
+    `config.get_base_dir()`."""
+    config.set_timestamp()
+    config.save_config()
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    return trainer
+
+
+def train(config: TrainerConfig) -> Path:
+    """Trains and returns the run's config.yml."""
+    setup_trainer(config).train()
+    return config.get_base_dir() / "config.yml"
