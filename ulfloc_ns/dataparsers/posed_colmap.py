@@ -45,7 +45,9 @@ def frames_from_reconstruction(rec: pycolmap.Reconstruction, image_dir: Path, wh
     for image in rec.images.values():
         cam = rec.cameras[image.camera_id]
         w2c = np.eye(4)
-        w2c[:3] = image.cam_from_world().matrix()
+        # pycolmap >= 3.12 made cam_from_world a method.
+        cfw = image.cam_from_world() if callable(image.cam_from_world) else image.cam_from_world
+        w2c[:3] = cfw.matrix()
         check_rotation(w2c[:3, :3], f"{where} (image {image.name})")
         frames[image.name] = Frame(
             name=image.name,

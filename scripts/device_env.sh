@@ -1,0 +1,11 @@
+# Source this on the offline GPU machine from the repo root: installs the carried wheel folders given as
+# arguments (default .whl) into /tmp/site and registers the plugin through nerfstudio's env variables.
+#   source scripts/device_env.sh .whl .whlx
+for d in "${@:-.whl}"; do
+  python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site "$d"/*.whl || return 1
+done
+[ -f .whl/sitecustomize.py ] && cp .whl/sitecustomize.py /tmp/site/
+export PATH=/tmp/site/bin:$PATH PYTHONPATH=/tmp/site:$PWD TORCH_CUDA_ARCH_LIST=9.0 MAX_JOBS=16 \
+  TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1 PYTHONUNBUFFERED=1
+export NERFSTUDIO_METHOD_CONFIGS="ulfloc=ulfloc_ns.method_configs:ulfloc"
+export NERFSTUDIO_DATAPARSER_CONFIGS="posed-colmap-data=ulfloc_ns.dataparsers.specs:posed_colmap"
