@@ -58,16 +58,17 @@ def project_points(points: Tensor, viewmats: Tensor, Ks: Tensor) -> Tuple[Tensor
     return uv, z
 
 
-def sample_map(fmap: Tensor, uv: Tensor, stride: float) -> Tensor:
-    """Bilinear read of a [D,h,w] map at continuous full-resolution pixel coordinates.
+def sample_map(fmap: Tensor, uv: Tensor, image_size: Tuple[int, int]) -> Tensor:
+    """Bilinear read of a map that covers a whole image, at continuous pixel coordinates of that image.
 
     Args:
-        fmap: [D,h,w] map at 1/stride of the image. uv: [N,2] pixel coordinates (centres at +0.5).
+        fmap: [D,h,w] map (any resolution, e.g. 1/8). uv: [N,2] image pixel coordinates (centres at +0.5).
+        image_size: (W, H) of the image the coordinates refer to.
     Returns:
-        [N,D] values, zeros outside the map.
+        [N,D] values, zeros outside the image.
     """
-    h, w = fmap.shape[-2:]
-    grid = torch.stack([uv[:, 0] / (stride * w), uv[:, 1] / (stride * h)], dim=-1) * 2 - 1
+    W, H = image_size
+    grid = torch.stack([uv[:, 0] / W, uv[:, 1] / H], dim=-1) * 2 - 1
     out = F.grid_sample(fmap[None], grid[None, None].to(fmap.dtype), mode="bilinear", align_corners=False)
     return out[0, :, 0].T
 
@@ -76,3 +77,39 @@ def scale_intrinsics(K: Tensor, sx: float, sy: float) -> Tensor:
     """Intrinsics of the same camera after resizing the image by (sx, sy); pixel centres stay at +0.5."""
     S = K.new_tensor([[sx, 0, 0], [0, sy, 0], [0, 0, 1.0]])
     return S @ K
+
+
+class SimilarityTransform:
+    """x_model = scale * (R @ x_dataset + t): nerfstudio's normalisation of a dataset's frame.
+
+    Built from a dataparser's `dataparser_transform` ([3,4]) and `dataparser_scale`. Maps points and
+    OpenCV world-to-camera poses both ways; camera depths scale by `scale`.
+    """
+
+    def __init__(self, transform: Tensor, scale: float):
+        self.R = transform[:3, :3].double()
+        self.t = transform[:3, 3].double()
+        self.scale = float(scale)
+
+    def points_to_model(self, x: Tensor) -> Tensor:
+        return (self.scale * (x.double() @ self.R.T + self.t)).to(x.dtype)
+
+    def points_to_dataset(self, x: Tensor) -> Tensor:
+        return ((x.double() / self.scale - self.t) @ self.R).to(x.dtype)
+
+    def viewmat_to_model(self, w2c: Tensor) -> Tensor:
+        """[...,4,4] w2c in the dataset frame -> the same camera in the model frame."""
+        w2c = w2c.double()
+        out = w2c.clone()
+        Rc, tc = w2c[..., :3, :3], w2c[..., :3, 3]
+        out[..., :3, :3] = Rc @ self.R.T
+        out[..., :3, 3] = self.scale * (tc - (Rc @ self.R.T @ self.t[:, None])[..., 0])
+        return out
+
+    def viewmat_to_dataset(self, w2c: Tensor) -> Tensor:
+        w2c = w2c.double()
+        out = w2c.clone()
+        Rm, tm = w2c[..., :3, :3], w2c[..., :3, 3]
+        out[..., :3, :3] = Rm @ self.R
+        out[..., :3, 3] = tm / self.scale + (Rm @ self.t[:, None])[..., 0]
+        return out

@@ -1,0 +1,32 @@
+"""Feature extractors behind one interface (`Extractor`): XFeat (default), SuperPoint, SIFT."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal, Optional
+
+from .base import Extractor, Keypoints
+
+FeatureName = Literal["xfeat", "superpoint", "sift"]
+
+
+def load_extractor(name: FeatureName, max_keypoints: int = 2048, superpoint_weights: Optional[Path] = None,
+                   device: str = "cpu") -> Extractor:
+    if name == "xfeat":
+        from .xfeat import XFeat
+
+        ext: Extractor = XFeat(max_keypoints)
+    elif name == "superpoint":
+        from .superpoint import SuperPoint
+
+        ext = SuperPoint(superpoint_weights, max_keypoints)
+    elif name == "sift":
+        from .sift import Sift
+
+        ext = Sift(max_keypoints)
+    else:
+        raise ValueError(f"unknown feature extractor {name!r} (expected xfeat, superpoint or sift)")
+    return ext.to(device)
+
+
+__all__ = ["Extractor", "FeatureName", "Keypoints", "load_extractor"]

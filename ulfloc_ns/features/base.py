@@ -1,0 +1,62 @@
+"""The one interface every feature extractor implements.
+
+Images are RGB float tensors in [0,1], [3,H,W] (or [B,3,H,W] for `dense`), on any device; keypoints
+are continuous pixel coordinates with pixel centres at +0.5; descriptors are L2-normalised.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+
+@dataclass
+class Keypoints:
+    keypoints: Tensor  # [N,2] (x, y)
+    scores: Tensor  # [N]
+    descriptors: Tensor  # [N,D]
+
+
+class Extractor(torch.nn.Module):
+    name: str = ""
+    dim: int = 0
+    has_dense: bool = True
+
+    def detect(self, image: Tensor) -> Keypoints:
+        raise NotImplementedError
+
+    def dense(self, images: Tensor) -> Tensor:
+        """[B,3,H,W] -> [B,D,H/8,W/8] per-pixel L2-normalised descriptors covering the whole image."""
+        raise NotImplementedError
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+
+def nms_topk(score: Tensor, radius: int, threshold: float, max_keypoints: int, border: int = 0):
+    """Local maxima of a [H,W] score map: the best `max_keypoints` above `threshold`.
+
+    Returns:
+        integer pixel indices [N,2] (x, y) and their scores [N], best first.
+    """
+    s = score[None, None]
+    peak = (s == F.max_pool2d(s, 2 * radius + 1, stride=1, padding=radius)) & (s > threshold)
+    peak = peak[0, 0]
+    if border > 0:
+        peak[:border] = peak[-border:] = False
+        peak[:, :border] = peak[:, -border:] = False
+    ys, xs = torch.nonzero(peak, as_tuple=True)
+    vals = score[ys, xs]
+    order = torch.argsort(vals, descending=True)[:max_keypoints]
+    return torch.stack([xs[order], ys[order]], dim=-1), vals[order]
+
+
+def sample_descriptors(dense: Tensor, keypoints: Tensor, image_size) -> Tensor:
+    """[D,h,w] map, [N,2] continuous keypoints of a (W,H) image -> [N,D] L2-normalised descriptors."""
+    from ..render.geometry import sample_map
+
+    return F.normalize(sample_map(dense, keypoints, image_size), dim=-1)

@@ -1,0 +1,1 @@
+"""Landmark map: Keypoint-Consensus sampling, Geometry-Weighted Feature Fusion, the landmark file."""

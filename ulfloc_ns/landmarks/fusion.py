@@ -1,0 +1,73 @@
+"""Geometry-Weighted Feature Fusion (GWFF).
+
+A landmark's descriptor is sum_k w_k f_k / sum_k w_k over the views that see it (inside the image and
+not occluded: `views.visible`), with w = |n . d|: n the axis of the Gaussian's smallest scale, d the
+unit vector from the Gaussian to the camera centre. f is read bilinearly from the 1/8 dense map at the
+projection (whole maps are never upsampled). `weighted=False` is the uniform mean ("GWFF w/o W").
+"""
+
+from __future__ import annotations
+
+from typing import Iterable, Tuple
+
+import torch
+import torch.nn.functional as F
+from gsplat.cuda._torch_impl import _quat_to_rotmat
+from torch import Tensor
+
+from ..render.geometry import sample_map
+from .views import View, visible
+
+
+def smallest_axis(quats: Tensor, scales: Tensor) -> Tensor:
+    """[N,4] wxyz quaternions, [N,3] scales -> [N,3] unit axis of the smallest scale."""
+    R = _quat_to_rotmat(F.normalize(quats, dim=-1))
+    return R.gather(2, scales.argmin(-1)[:, None, None].expand(-1, 3, 1)).squeeze(-1)
+
+
+def view_weights(points: Tensor, normals: Tensor, centre: Tensor) -> Tensor:
+    """[N] |n . d| with d the unit direction from each point to the camera centre."""
+    return (normals * F.normalize(centre[None] - points, dim=-1)).sum(-1).abs()
+
+
+def fuse(points: Tensor, normals: Tensor, views: Iterable[Tuple[View, Tensor]], weighted: bool = True,
+         **vis_kw) -> Tuple[Tensor, Tensor, Tensor]:
+    """Fused landmark descriptors.
+
+    Args:
+        points: [L,3] landmark centres, normals [L,3] (model frame).
+        views: (view, dense map [D,h,w] of the view's image) pairs.
+    Returns:
+        descriptors [L,D] (L2-normalised; zero for landmarks no view sees), weight sums [L], view counts [L].
+    """
+    acc, wsum = None, torch.zeros(len(points), device=points.device)
+    count = torch.zeros(len(points), dtype=torch.int32, device=points.device)
+    for view, dense in views:
+        vis, uv, _ = visible(points, view, **vis_kw)
+        ids = torch.nonzero(vis).squeeze(-1)
+        if acc is None:
+            acc = torch.zeros(len(points), dense.shape[0], device=points.device)
+        w = view_weights(points[ids], normals[ids], view.centre.to(points)) if weighted else torch.ones(len(ids), device=points.device)
+        f = sample_map(dense.to(points), uv[ids], view.size)
+        acc.index_add_(0, ids, w[:, None] * f)
+        wsum.index_add_(0, ids, w)
+        count[ids] += 1
+    assert acc is not None, "no views"
+    return F.normalize(acc / wsum.clamp_min(1e-8)[:, None], dim=-1), wsum, count
+
+
+def consistency(desc: Tensor, points: Tensor, views: Iterable[Tuple[View, Tensor]], **vis_kw) -> Tensor:
+    """The paper's feature-consistency diagnostic D(g) = 1 - mean_views <f_g, F(I)[u,v]> (unit vectors).
+
+    Returns:
+        [L] values (NaN where no view sees the landmark).
+    """
+    s = torch.zeros(len(points), device=points.device)
+    n = torch.zeros(len(points), device=points.device)
+    for view, dense in views:
+        vis, uv, _ = visible(points, view, **vis_kw)
+        ids = torch.nonzero(vis).squeeze(-1)
+        f = F.normalize(sample_map(dense.to(points), uv[ids], view.size), dim=-1)
+        s.index_add_(0, ids, (f * desc[ids]).sum(-1))
+        n.index_add_(0, ids, torch.ones_like(ids, dtype=s.dtype))
+    return 1 - s / n
