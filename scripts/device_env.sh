@@ -8,4 +8,4 @@ done
 export PATH=/tmp/site/bin:$PATH PYTHONPATH=/tmp/site:$PWD TORCH_CUDA_ARCH_LIST=9.0 MAX_JOBS=16 \
   TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1 PYTHONUNBUFFERED=1
 export NERFSTUDIO_METHOD_CONFIGS="ulfloc=ulfloc_ns.method_configs:ulfloc"
-export NERFSTUDIO_DATAPARSER_CONFIGS="posed-colmap-data=ulfloc_ns.dataparsers.specs:posed_colmap"
+export NERFSTUDIO_DATAPARSER_CONFIGS="posed-colmap-data=ulfloc_ns.dataparsers.specs:posed_colmap,sevenscenes-data=ulfloc_ns.dataparsers.specs:sevenscenes,twelvescenes-data=ulfloc_ns.dataparsers.specs:twelvescenes,cambridge-data=ulfloc_ns.dataparsers.specs:cambridge"

@@ -86,17 +86,19 @@ def undistorted_intrinsics(K: np.ndarray, dist: Optional[np.ndarray], width: int
     return np.diag([w / width, h / height, 1.0]) @ K, w, h
 
 
-def undistort(image: np.ndarray, K: np.ndarray, dist: Optional[np.ndarray], downscale: int = 1):
-    """Undistorts and downscales an image; returns it with its pinhole K (see `undistorted_intrinsics`)."""
+def undistort(image: np.ndarray, K: np.ndarray, dist: Optional[np.ndarray], downscale: int = 1, nearest: bool = False):
+    """Undistorts and downscales an image (a mask with `nearest`); returns it with its pinhole K (see
+    `undistorted_intrinsics`)."""
     height, width = image.shape[:2]
     K_out, w, h = undistorted_intrinsics(K, dist, width, height, downscale)
     if _has_distortion(dist):
         K_full = np.diag([width / w, height / h, 1.0]) @ K_out
         unshift = np.linalg.inv(_SHIFT)
         mapx, mapy = cv2.initUndistortRectifyMap(unshift @ K, dist, None, unshift @ K_full, (width, height), cv2.CV_32FC1)
-        image = cv2.remap(image, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        image = cv2.remap(image, mapx, mapy, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_CONSTANT)
     if downscale > 1:
-        image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+        image = cv2.resize(image, (w, h), interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
     return image, K_out
 
 
@@ -143,24 +145,27 @@ class UlflocDataParser(DataParser):
         key = hashlib.sha1(str(self.config.data.resolve()).encode()).hexdigest()[:12]
         return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "ulfloc_ns" / key
 
-    def prepare(self, frame: Frame) -> Tuple[Path, np.ndarray, int, int]:
-        """The image file the model sees (cached when undistorted or downscaled) and its K, W, H."""
+    def prepare(self, frame: Frame) -> Tuple[Path, Optional[Path], np.ndarray, int, int]:
+        """The image (and mask) files the model sees, cached when undistorted or downscaled, and K, W, H."""
         d = self.config.downscale_factor
         K, w, h = undistorted_intrinsics(frame.K, frame.dist, frame.width, frame.height, d)
         if not _has_distortion(frame.dist) and d == 1:
-            return frame.image, K, w, h
+            return frame.image, frame.mask, K, w, h
         sig = hashlib.sha1(np.concatenate([frame.K.ravel(), [] if frame.dist is None else frame.dist, [d]]).tobytes())
-        out = self.cache_root / f"d{d}-{sig.hexdigest()[:8]}" / (frame.name + ".png")
-        if not out.exists():
-            img = cv2.imread(str(frame.image), cv2.IMREAD_UNCHANGED)
+        folder = self.cache_root / f"d{d}-{sig.hexdigest()[:8]}"
+        out = [folder / (frame.name + ".png"), None if frame.mask is None else folder / (frame.name + ".mask.png")]
+        for src, dst, nearest in ((frame.image, out[0], False), (frame.mask, out[1], True)):
+            if src is None or dst.exists():
+                continue
+            img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
             if img is None:
-                raise DatasetError(f"{frame.image}: cannot read the image")
+                raise DatasetError(f"{src}: cannot read the image")
             if img.shape[:2] != (frame.height, frame.width):
                 raise DatasetError(
-                    f"{frame.image}: image is {img.shape[1]}x{img.shape[0]}, the intrinsics say {frame.width}x{frame.height}"
+                    f"{src}: image is {img.shape[1]}x{img.shape[0]}, the intrinsics say {frame.width}x{frame.height}"
                 )
-            atomic_write_image(out, undistort(img, frame.K, frame.dist, d)[0])
-        return out, K, w, h
+            atomic_write_image(dst, undistort(img, frame.K, frame.dist, d, nearest)[0])
+        return out[0], out[1], K, w, h
 
     @cached_property
     def normalisation(self) -> Tuple[torch.Tensor, float]:
@@ -184,15 +189,15 @@ class UlflocDataParser(DataParser):
         c2w = torch.from_numpy(np.stack([opencv_to_opengl_c2w(f.w2c) for f in frames])).float()
         c2w = transform @ c2w
         c2w[:, :3, 3] *= scale
-        Ks = np.stack([p[1] for p in prepared])
+        Ks = np.stack([p[2] for p in prepared])
         cameras = Cameras(
             camera_to_worlds=c2w,
             fx=torch.tensor(Ks[:, 0, 0], dtype=torch.float32)[:, None],
             fy=torch.tensor(Ks[:, 1, 1], dtype=torch.float32)[:, None],
             cx=torch.tensor(Ks[:, 0, 2], dtype=torch.float32)[:, None],
             cy=torch.tensor(Ks[:, 1, 2], dtype=torch.float32)[:, None],
-            width=torch.tensor([p[2] for p in prepared])[:, None],
-            height=torch.tensor([p[3] for p in prepared])[:, None],
+            width=torch.tensor([p[3] for p in prepared])[:, None],
+            height=torch.tensor([p[4] for p in prepared])[:, None],
             camera_type=CameraType.PERSPECTIVE,
         )
         metadata = {"names": [f.name for f in frames]}
@@ -203,7 +208,7 @@ class UlflocDataParser(DataParser):
             metadata["points3D_rgb"] = torch.from_numpy(self.frames.points_rgb).to(torch.uint8)
         elif split == "train":
             CONSOLE.print(f"[yellow]{self.config.data}: no seed points; the 3DGS starts from random points")
-        masks = [f.mask for f in frames]
+        masks = [p[1] for p in prepared]
         return DataparserOutputs(
             image_filenames=[p[0] for p in prepared],
             cameras=cameras,

@@ -24,13 +24,22 @@ class Extractor(torch.nn.Module):
     name: str = ""
     dim: int = 0
     has_dense: bool = True
+    has_learned_fine: bool = False
 
     def detect(self, image: Tensor) -> Keypoints:
         raise NotImplementedError
 
-    def dense(self, images: Tensor) -> Tensor:
-        """[B,3,H,W] -> [B,D,H/8,W/8] per-pixel L2-normalised descriptors covering the whole image."""
+    def dense(self, images: Tensor, raw: bool = False) -> Tensor:
+        """[B,3,H,W] -> [B,D,H/8,W/8] descriptors covering the whole image, L2-normalised per pixel
+        unless `raw` (the network's output, as a learned fine matcher wants it)."""
         raise NotImplementedError
+
+    def fine_offsets(self, raw_a: Tensor, raw_b: Tensor):
+        """A learned sub-cell refinement, where the extractor has one: for matched 1/8 cells with raw
+        descriptors [M,D] in image a and b, the offsets [M,2] (pixels, from the cell's top-left pixel) of
+        the point in a that matches the top-left pixel of the cell in b, and their confidences [M].
+        None when the extractor has no such head."""
+        return None
 
     @property
     def device(self) -> torch.device:

@@ -21,7 +21,7 @@ class Sift(Extractor):
         self._anchor = torch.nn.Parameter(torch.zeros(0), requires_grad=False)  # carries the device
         self.max_keypoints = max_keypoints
 
-    def dense(self, images: Tensor) -> Tensor:
+    def dense(self, images: Tensor, raw: bool = False) -> Tensor:
         raise ValueError("SIFT has no dense descriptors: use --features xfeat or superpoint for refinement")
 
     @torch.inference_mode()

@@ -51,12 +51,12 @@ class SuperPoint(Extractor):
         x = pool(relu(self.conv3b(relu(self.conv3a(x)))))
         x = relu(self.conv4b(relu(self.conv4a(x))))
         semi = self.convPb(relu(self.convPa(x)))
-        desc = F.normalize(self.convDb(relu(self.convDa(x))), dim=1)
-        return semi, desc
+        return semi, self.convDb(relu(self.convDa(x)))
 
     @torch.inference_mode()
-    def dense(self, images: Tensor) -> Tensor:
-        return self._forward(images)[1]
+    def dense(self, images: Tensor, raw: bool = False) -> Tensor:
+        desc = self._forward(images)[1]
+        return desc if raw else F.normalize(desc, dim=1)
 
     @torch.inference_mode()
     def detect(self, image: Tensor) -> Keypoints:
@@ -66,4 +66,4 @@ class SuperPoint(Extractor):
         heat = F.softmax(semi, 1)[0, :64].reshape(8, 8, h8, w8).permute(2, 0, 3, 1).reshape(h8 * 8, w8 * 8)
         idx, scores = nms_topk(heat, self.nms_radius, self.threshold, self.max_keypoints, self.border)
         kpts = (idx.float() + 0.5) * torch.tensor([W / (w8 * 8), H / (h8 * 8)], device=idx.device)
-        return Keypoints(kpts, scores, sample_descriptors(desc[0], kpts, (W, H)))
+        return Keypoints(kpts, scores, sample_descriptors(F.normalize(desc[0], dim=0), kpts, (W, H)))

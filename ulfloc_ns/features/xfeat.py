@@ -20,6 +20,7 @@ class XFeat(Extractor):
 
     name = "xfeat"
     dim = 64
+    has_learned_fine = True
 
     def __init__(self, max_keypoints: int = 2048, detection_threshold: float = 0.05):
         super().__init__()
@@ -39,9 +40,19 @@ class XFeat(Extractor):
         return self.net(x)
 
     @torch.inference_mode()
-    def dense(self, images: Tensor) -> Tensor:
+    def dense(self, images: Tensor, raw: bool = False) -> Tensor:
         feats, _, _ = self._forward(images)
-        return F.normalize(feats, dim=1)
+        return feats if raw else F.normalize(feats, dim=1)
+
+    @torch.inference_mode()
+    def fine_offsets(self, raw_a: Tensor, raw_b: Tensor):
+        """XFeat*'s fine matcher: 8x8 offset logits, soft-argmax at temperature 3 (XFeat's recipe)."""
+        logits = self.net.fine_matcher(torch.cat([raw_a, raw_b], dim=-1))
+        prob = F.softmax(3 * logits, dim=-1)
+        grid = torch.arange(8, device=logits.device, dtype=prob.dtype) - 3.5
+        p = prob.view(-1, 8, 8)
+        offsets = torch.stack([(p.sum(1) * grid).sum(-1), (p.sum(2) * grid).sum(-1)], -1)
+        return offsets, prob.max(-1).values
 
     @torch.inference_mode()
     def detect(self, image: Tensor) -> Keypoints:

@@ -1,0 +1,106 @@
+"""7-Scenes, 12-Scenes and Cambridge parsers on tiny fixtures in the official layouts."""
+
+import numpy as np
+import pytest
+import torch
+
+from ulfloc_ns.dataparsers.base import DatasetError
+from ulfloc_ns.dataparsers.cambridge import CambridgeDataParserConfig
+from ulfloc_ns.dataparsers.rgbd_scenes import SevenScenesDataParserConfig, TwelveScenesDataParserConfig
+
+from .fixtures import write_cambridge, write_sevenscenes, write_twelvescenes
+
+
+def outputs(cfg):
+    parser = cfg.setup()
+    return parser.get_dataparser_outputs("train"), parser.get_dataparser_outputs("test")
+
+
+def assert_round_trip(out, scene, names_to_ids):
+    back = out.transform_poses_to_original_space(out.cameras.camera_to_worlds, "opencv").double()
+    ids = [names_to_ids(n) for n in out.metadata["names"]]
+    gt = torch.linalg.inv(scene.viewmats[ids].double())[:, :3]
+    assert (back - gt).abs().max() < 1e-5
+
+
+@pytest.fixture(scope="module")
+def seven(synthetic_scene, tmp_path_factory):
+    return write_sevenscenes(synthetic_scene, tmp_path_factory.mktemp("7scenes"))
+
+
+def seven_ids(name):
+    seq, k = int(name[4:6]), int(name.split("frame-")[1][:6])
+    return (seq - 1) * 3 + k
+
+
+def test_sevenscenes_original_and_pgt(seven, synthetic_scene):
+    train, test = outputs(SevenScenesDataParserConfig(data=seven, ground_truth="original"))
+    assert len(train.image_filenames) == 3 and len(test.image_filenames) == 3
+    assert float(train.cameras.fx[0]) == 525.0 and float(train.cameras.cx[0]) == 320.0
+    assert_round_trip(test, synthetic_scene, seven_ids)
+    assert len(train.metadata["points3D_xyz"]) > 100  # back-projected depth
+    train, test = outputs(SevenScenesDataParserConfig(data=seven))  # auto -> pGT files
+    assert float(test.cameras.fx[0]) == pytest.approx(526.5) and test.metadata["names"][0] == "seq-02/frame-000000.color.png"
+    assert_round_trip(train, synthetic_scene, seven_ids)
+
+
+def test_sevenscenes_errors_name_file_and_line(seven, tmp_path):
+    import shutil
+
+    bad = tmp_path / "chess"
+    shutil.copytree(seven, bad)
+    (bad / "chess_train.txt").unlink()
+    np.savetxt(bad / "seq-01" / "frame-000001.pose.txt", np.eye(4) * 2)
+    with pytest.raises(DatasetError, match=r"frame-000001.pose.txt: the pose's rotation is not a rotation"):
+        outputs(SevenScenesDataParserConfig(data=bad))
+    (bad / "TestSplit.txt").write_text("sequence2\nseq3\n")
+    with pytest.raises(DatasetError, match=r"TestSplit.txt:2: expected a line like 'sequence1'"):
+        outputs(SevenScenesDataParserConfig(data=bad, ground_truth="original"))
+
+
+def test_twelvescenes(synthetic_scene, tmp_path):
+    d = write_twelvescenes(synthetic_scene, tmp_path)
+    train, test = outputs(TwelveScenesDataParserConfig(data=d))
+    assert test.metadata["names"] == ["frame-000000.color.jpg", "frame-000001.color.jpg"]
+    assert len(train.image_filenames) == 3 and int(train.cameras.width[0]) == 320
+    assert float(train.cameras.fx[0]) == pytest.approx(2 * float(synthetic_scene.K[0, 0]))
+    assert_round_trip(train, synthetic_scene, lambda n: int(n[6:12]))
+    assert len(train.metadata["points3D_xyz"]) > 100
+
+
+def test_cambridge(synthetic_scene, tmp_path, capsys):
+    d = write_cambridge(synthetic_scene, tmp_path)
+    cfg = CambridgeDataParserConfig(data=d, image_size=(480, 270), downscale_factor=1)
+    train, test = outputs(cfg)
+    assert len(train.image_filenames) == 4 and len(test.image_filenames) == 2
+    assert float(test.cameras.cx[0]) == 240.0
+    assert_round_trip(train, synthetic_scene, lambda n: int(n[-9:-4]) - 1)
+    assert len(train.metadata["points3D_xyz"]) == len(synthetic_scene.gaussians.means[::400])
+    assert "check the pose convention" not in capsys.readouterr().out
+    # A radial k1 in the NVM: images are undistorted (new pinhole K) the same way for both splits.
+    nvm = d / "reconstruction.nvm"
+    nvm.write_text(nvm.read_text().replace(" 0 0\n", " 0.05 0\n"))
+    train, test = outputs(CambridgeDataParserConfig(data=d, image_size=(480, 270), downscale_factor=2, cache_dir=tmp_path / "c"))
+    assert int(train.cameras.width[0]) == 240 and float(train.cameras.fx[0]) != pytest.approx(float(synthetic_scene.K[0, 0]))
+    assert torch.equal(train.cameras.fx[0], test.cameras.fx[0])
+    (d / "dataset_test.txt").write_text((d / "dataset_test.txt").read_text() + "seq1/frame00002.png 1 2 3\n")
+    with pytest.raises(DatasetError, match=r"dataset_test.txt:6: expected"):
+        outputs(cfg)
+
+
+@pytest.mark.parametrize("kind", ["seven", "twelve", "cambridge", "colmap"])
+def test_ulfloc_trains_through_every_parser(kind, synthetic_scene, synthetic_root, tmp_path):
+    from ulfloc_ns.dataparsers.posed_colmap import PosedColmapDataParserConfig
+    from ulfloc_ns.training import make_config, train
+
+    cfgs = {
+        "seven": lambda: SevenScenesDataParserConfig(data=write_sevenscenes(synthetic_scene, tmp_path), downscale_factor=4,
+                                                     cache_dir=tmp_path / "c"),
+        "twelve": lambda: TwelveScenesDataParserConfig(data=write_twelvescenes(synthetic_scene, tmp_path)),
+        "cambridge": lambda: CambridgeDataParserConfig(data=write_cambridge(synthetic_scene, tmp_path), image_size=(480, 270),
+                                                       downscale_factor=3, cache_dir=tmp_path / "c"),
+        "colmap": lambda: PosedColmapDataParserConfig(data=synthetic_root),
+    }
+    cfg = make_config(cfgs[kind](), tmp_path / "runs", max_steps=3, device="cpu")
+    config_path = train(cfg)
+    assert list((config_path.parent / "nerfstudio_models").glob("step-*.ckpt"))

@@ -1,0 +1,49 @@
+"""Pose files in hloc's format: one `name qw qx qy qz tx ty tz` line per image, world-to-camera."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Dict
+
+import numpy as np
+
+from ..render.geometry import qvec_to_rotmat, rotmat_to_qvec
+
+
+class PoseFileError(ValueError):
+    """A malformed pose file; the message names the file and the line."""
+
+
+def write_poses(path: Path, poses: Dict[str, np.ndarray]) -> None:
+    """Writes {name: [4,4] w2c} atomically, in the given order."""
+    path = Path(path)
+    lines = []
+    for name, T in poses.items():
+        q, t = rotmat_to_qvec(T[:3, :3]), T[:3, 3]
+        lines.append(f"{name} " + " ".join(f"{v:.12g}" for v in (*q, *t)) + "\n")
+    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
+    tmp.write_text("".join(lines))
+    os.replace(tmp, path)
+
+
+def read_poses(path: Path) -> Dict[str, np.ndarray]:
+    """{name: [4,4] w2c} from an hloc pose file (names may contain no spaces)."""
+    path = Path(path)
+    if not path.is_file():
+        raise PoseFileError(f"{path}: no such pose file")
+    poses = {}
+    for i, line in enumerate(path.read_text().splitlines()):
+        if not line.strip() or line.startswith("#"):
+            continue
+        parts = line.split()
+        try:
+            vals = np.array([float(v) for v in parts[1:]])
+        except ValueError:
+            vals = np.zeros(0)
+        if len(vals) != 7 or not np.all(np.isfinite(vals)) or np.linalg.norm(vals[:4]) < 1e-8:
+            raise PoseFileError(f"{path}:{i + 1}: expected 'name qw qx qy qz tx ty tz'")
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = qvec_to_rotmat(vals[:4]), vals[4:]
+        poses[parts[0]] = T
+    return poses

@@ -1,0 +1,42 @@
+"""PnP with poselib's LO-RANSAC for a pinhole camera (pixel centres at +0.5, as poselib/COLMAP)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+import poselib
+
+
+@dataclass
+class PnPResult:
+    w2c: np.ndarray  # [4,4]
+    inliers: np.ndarray  # [N] bool
+    num_inliers: int
+
+
+def solve_pnp(p2d: np.ndarray, p3d: np.ndarray, K: np.ndarray, width: int, height: int, max_reproj: float,
+              max_iterations: int = 100000, min_iterations: int = 1000, success_prob: float = 0.99999) -> Optional[PnPResult]:
+    """Absolute pose from [N,2] pixels and [N,3] points; None when there are fewer than 4 or RANSAC fails."""
+    if len(p2d) < 4:
+        return None
+    camera = {"model": "PINHOLE", "width": int(width), "height": int(height),
+              "params": [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]}
+    ransac = {"max_reproj_error": float(max_reproj), "max_iterations": max_iterations,
+              "min_iterations": min_iterations, "success_prob": success_prob}
+    pose, info = poselib.estimate_absolute_pose(np.asarray(p2d, np.float64), np.asarray(p3d, np.float64), camera, ransac, {})
+    inliers = np.asarray(info["inliers"], dtype=bool)
+    if not inliers.any() or not np.all(np.isfinite(pose.t)):
+        return None
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = pose.R, pose.t
+    return PnPResult(T, inliers, int(inliers.sum()))
+
+
+def count_inliers(w2c: np.ndarray, p2d: np.ndarray, p3d: np.ndarray, K: np.ndarray, max_reproj: float) -> int:
+    """Correspondences that a pose reprojects within `max_reproj` pixels (points in front only)."""
+    cam = p3d @ w2c[:3, :3].T + w2c[:3, 3]
+    z = cam[:, 2]
+    uv = (cam @ K.T)[:, :2] / np.maximum(z, 1e-12)[:, None]
+    return int(((z > 0) & (np.linalg.norm(uv - p2d, axis=1) <= max_reproj)).sum())
