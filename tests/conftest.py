@@ -48,7 +48,7 @@ def trained(synthetic_root, tmp_path_factory):
     from ulfloc_ns.evaluation.render_metrics import split_psnr
 
     out = tmp_path_factory.mktemp("runs")
-    cfg = make_config(PosedColmapDataParserConfig(data=synthetic_root, cache_dir=out / "cache"), out, max_steps=150, device="cpu")
+    cfg = make_config(PosedColmapDataParserConfig(data=synthetic_root, cache_dir=out / "cache"), out, max_steps=500, device="cpu")
     trainer = setup_trainer(cfg)
     before = split_psnr(trainer.pipeline, "test")
     trainer.train()

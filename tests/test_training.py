@@ -17,8 +17,9 @@ def test_training_improves_and_writes_run(trained):
     assert json.loads((run / "dataparser_transforms.json").read_text())["scale"] > 0
     assert list((run / "nerfstudio_models").glob("step-*.ckpt"))
     psnr_after = split_psnr(trainer.pipeline, "test")
-    assert psnr_after > psnr_before + 3.0, (psnr_before, psnr_after)
-    assert psnr_after > 17.0, psnr_after
+    assert torch.isfinite(trainer.pipeline.model.means).all()
+    assert psnr_after > psnr_before + 8.0, (psnr_before, psnr_after)
+    assert psnr_after > 25.0, psnr_after
 
 
 def test_reloaded_map_renders_like_the_trained_one(trained):
@@ -33,3 +34,15 @@ def test_reloaded_map_renders_like_the_trained_one(trained):
     assert loaded.model.num_points == trainer.pipeline.model.num_points
     assert torch.allclose(a, b, atol=1e-5)
     assert np.isclose(float(loaded.model.means.sum()), float(trainer.pipeline.model.means.sum()))
+
+
+def test_ns_train_can_build_landmarks_after_training(synthetic_root, tmp_path):
+    from ulfloc_ns.dataparsers.posed_colmap import PosedColmapDataParserConfig
+    from ulfloc_ns.landmarks.io import Landmarks
+    from ulfloc_ns.training import make_config, train
+
+    cfg = make_config(PosedColmapDataParserConfig(data=synthetic_root), tmp_path, max_steps=5, device="cpu")
+    cfg.pipeline.model.build_landmarks = True
+    config_path = train(cfg)
+    lm = Landmarks.load(config_path.parent / "landmarks.pt")
+    assert len(lm) > 100 and lm.info["features"] == "xfeat" and lm.info["step"] == 4

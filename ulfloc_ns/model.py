@@ -13,11 +13,12 @@ Departures from `SplatfactoModel` (nerfstudio 1.1.5), and why:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, Literal, Optional, Type, Union
+from typing import Dict, List, Literal, Optional, Type, Union
 
 import torch
 from gsplat.strategy import DefaultStrategy
 from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
 from nerfstudio.models.splatfacto import (
     RGB2SH,
     SplatfactoModel,
@@ -42,6 +43,8 @@ class UlflocModelConfig(SplatfactoModelConfig):
     """auto: gsplat on CUDA tensors, the torch rasterizer otherwise (ULFLOC_RASTERIZER overrides)."""
     use_lpips: bool = False
     """Build torchmetrics' LPIPS for eval (downloads AlexNet weights unless they are cached)."""
+    build_landmarks: bool = False
+    """After training, build landmarks.pt beside config.yml with `ns-localize build-landmarks` defaults."""
     rasterize_mode: Literal["classic", "antialiased"] = "antialiased"
     """Antialiased (as the paper's code): renders stay consistent when localization renders at another
     resolution than training did."""
@@ -192,3 +195,18 @@ class UlflocModel(SplatfactoModel):
         if not self.training:
             background = background.expand(H, W, 3)
         return {"rgb": rgb.squeeze(0), "depth": depth, "accumulation": alpha.squeeze(0), "background": background}
+
+    def get_training_callbacks(self, attrs: TrainingCallbackAttributes) -> List[TrainingCallback]:
+        cbs = super().get_training_callbacks(attrs)
+        if self.config.build_landmarks and attrs.trainer is not None:
+            cbs.append(TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN], self._build_landmarks, args=[attrs.trainer]))
+        return cbs
+
+    def _build_landmarks(self, trainer, step: int) -> None:
+        """nerfstudio's after-training hook: the final checkpoint is written when it runs."""
+        from .landmarks.build import LandmarkConfig, build_landmarks
+        from .loading import TrainedMap
+
+        ckpt = sorted(trainer.checkpoint_dir.glob("step-*.ckpt"))[-1]
+        tm = TrainedMap(trainer.config, trainer.pipeline, step, ckpt)
+        build_landmarks(tm, LandmarkConfig(), str(self.device)).save(trainer.config.get_base_dir() / "landmarks.pt")

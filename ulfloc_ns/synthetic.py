@@ -41,7 +41,7 @@ class SyntheticConfig:
     """Distance between neighbouring surface Gaussians (scene units)."""
     num_boxes: int = 3
     orbit_radius: float = 0.7
-    num_seed_points: int = 10000
+    num_seed_points: int = 30000
 
 
 @dataclass

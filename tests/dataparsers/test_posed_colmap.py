@@ -30,7 +30,7 @@ def test_splits_intrinsics_and_round_trip(synthetic_root, synthetic_scene):
     # The normalisation is fitted on training poses only, and brings them within [-1, 1].
     assert train.cameras.camera_to_worlds[:, :3, 3].abs().max() <= 1.0 + 1e-6
     assert torch.equal(train.dataparser_transform, test.dataparser_transform)
-    assert train.metadata["points3D_xyz"].shape == (10000, 3)
+    assert train.metadata["points3D_xyz"].shape == (30000, 3)
 
 
 def test_missing_and_corrupt_inputs_name_the_file(synthetic_root, tmp_path):

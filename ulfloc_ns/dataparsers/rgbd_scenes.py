@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 import pycolmap
 
-from ..render.geometry import qvec_to_rotmat
+from ..evaluation.poses import read_pose_lines
 from .base import DatasetError, Frame, SceneFrames, UlflocDataParser, UlflocDataParserConfig, check_rotation
 from .posed_colmap import frames_from_reconstruction, read_name_list, split_by_list
 
@@ -45,20 +45,9 @@ def read_pose_matrix(path: Path) -> np.ndarray:
 def read_pgt_file(path: Path, image_root: Path, width: int, height: int) -> List[Frame]:
     """Brachmann et al.'s pseudo-ground-truth file: `rgb_file qw qx qy qz tx ty tz f` per line."""
     frames = []
-    for i, line in enumerate(path.read_text().splitlines()):
-        if not line.strip() or line.startswith("#"):
-            continue
-        parts = line.split()
-        try:
-            vals = np.array([float(v) for v in parts[1:]])
-            assert len(vals) == 8 and np.all(np.isfinite(vals))
-        except (ValueError, AssertionError):
-            raise DatasetError(f"{path}:{i + 1}: expected 'rgb_file qw qx qy qz tx ty tz f'") from None
-        w2c = np.eye(4)
-        w2c[:3, :3], w2c[:3, 3] = qvec_to_rotmat(vals[:4]), vals[4:7]
-        f = vals[7]
+    for _, name, w2c, (f,) in read_pose_lines(path, extra=1, error=DatasetError):
         K = np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
-        frames.append(Frame(parts[0], image_root / parts[0], K, width, height, w2c))
+        frames.append(Frame(name, image_root / name, K, width, height, w2c))
     return frames
 
 

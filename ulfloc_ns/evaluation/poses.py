@@ -27,12 +27,17 @@ def write_poses(path: Path, poses: Dict[str, np.ndarray]) -> None:
     os.replace(tmp, path)
 
 
-def read_poses(path: Path) -> Dict[str, np.ndarray]:
-    """{name: [4,4] w2c} from an hloc pose file (names may contain no spaces)."""
+def read_pose_lines(path: Path, extra: int = 0, error=None):
+    """Yields (line number, name, [4,4] w2c, extra values) of `name qw qx qy qz tx ty tz [extra...]` lines.
+
+    Args:
+        extra: how many numbers follow the pose on each line. error: exception class for bad lines.
+    """
+    error = error or PoseFileError
     path = Path(path)
     if not path.is_file():
-        raise PoseFileError(f"{path}: no such pose file")
-    poses = {}
+        raise error(f"{path}: no such pose file")
+    fmt = "name qw qx qy qz tx ty tz" + " x" * extra
     for i, line in enumerate(path.read_text().splitlines()):
         if not line.strip() or line.startswith("#"):
             continue
@@ -41,9 +46,13 @@ def read_poses(path: Path) -> Dict[str, np.ndarray]:
             vals = np.array([float(v) for v in parts[1:]])
         except ValueError:
             vals = np.zeros(0)
-        if len(vals) != 7 or not np.all(np.isfinite(vals)) or np.linalg.norm(vals[:4]) < 1e-8:
-            raise PoseFileError(f"{path}:{i + 1}: expected 'name qw qx qy qz tx ty tz'")
+        if len(vals) != 7 + extra or not np.all(np.isfinite(vals)) or np.linalg.norm(vals[:4]) < 1e-8:
+            raise error(f"{path}:{i + 1}: expected '{fmt}'")
         T = np.eye(4)
-        T[:3, :3], T[:3, 3] = qvec_to_rotmat(vals[:4]), vals[4:]
-        poses[parts[0]] = T
-    return poses
+        T[:3, :3], T[:3, 3] = qvec_to_rotmat(vals[:4]), vals[4:7]
+        yield i + 1, parts[0], T, vals[7:]
+
+
+def read_poses(path: Path) -> Dict[str, np.ndarray]:
+    """{name: [4,4] w2c} from an hloc pose file (names may contain no spaces)."""
+    return {name: T for _, name, T, _ in read_pose_lines(path)}

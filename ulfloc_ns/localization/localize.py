@@ -42,13 +42,14 @@ class LocalizeConfig:
     """Minimum cosine similarity of a keypoint-landmark match."""
     mutual: bool = False
     coarse_reproj: float = 12.0
-    """RANSAC threshold in pixels at the query's resolution."""
+    """RANSAC threshold in pixels for a 640-px long edge (the paper's 12 px on 7-Scenes), scaled with the
+    query's long edge."""
     min_inliers: int = 15
     refine_iters: int = 1
     refine_long_edge: int = 640
     """Working resolution of the refinement (sides rounded to multiples of 32)."""
     refine_reproj: float = 8.0
-    """RANSAC threshold of the refinement, in working-resolution pixels."""
+    """RANSAC threshold of the refinement in pixels for a 640-px working long edge, scaled likewise."""
     dense: DenseMatchConfig = field(default_factory=DenseMatchConfig)
     background: float = 0.5
     """Grey level behind the render (uncovered pixels never match: their cells are masked)."""
@@ -89,7 +90,7 @@ class Localizer:
         qi, li = match_landmarks(kp.descriptors, self.lm_desc, self.cfg.match_threshold, self.cfg.mutual)
         out["matches"] = len(qi)
         res = solve_pnp(kp.keypoints[qi].double().cpu().numpy(), self.lm_xyz[li.cpu().numpy()], K, W, H,
-                        self.cfg.coarse_reproj)
+                        self.cfg.coarse_reproj * max(W, H) / 640)
         out["inliers"] = 0 if res is None else res.num_inliers
         if res is not None:
             self._inlier_keypoints = kp.keypoints[qi].cpu().numpy()[res.inliers]
@@ -125,7 +126,7 @@ class Localizer:
                      self.cfg.dense.min_alpha)
         p3d = self.frame.points_to_dataset(X.cpu()).numpy()
         p2d = (q_px[ok].double().cpu() * torch.tensor([W / Ww, H / Hw], dtype=torch.float64)).numpy()
-        thr = self.cfg.refine_reproj * W / Ww
+        thr = self.cfg.refine_reproj * max(Ww, Hw) / 640 * W / Ww  # in query pixels
         stats["correspondences"] = len(p2d)
         res = solve_pnp(p2d, p3d, K, W, H, thr, max_iterations=1000, min_iterations=100)
         stats["inliers"] = 0 if res is None else res.num_inliers

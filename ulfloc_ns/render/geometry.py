@@ -92,24 +92,28 @@ class SimilarityTransform:
         self.scale = float(scale)
 
     def points_to_model(self, x: Tensor) -> Tensor:
-        return (self.scale * (x.double() @ self.R.T + self.t)).to(x.dtype)
+        R, t = self.R.to(x.device), self.t.to(x.device)
+        return (self.scale * (x.double() @ R.T + t)).to(x.dtype)
 
     def points_to_dataset(self, x: Tensor) -> Tensor:
-        return ((x.double() / self.scale - self.t) @ self.R).to(x.dtype)
+        R, t = self.R.to(x.device), self.t.to(x.device)
+        return ((x.double() / self.scale - t) @ R).to(x.dtype)
 
     def viewmat_to_model(self, w2c: Tensor) -> Tensor:
         """[...,4,4] w2c in the dataset frame -> the same camera in the model frame."""
         w2c = w2c.double()
+        R, t = self.R.to(w2c.device), self.t.to(w2c.device)
         out = w2c.clone()
         Rc, tc = w2c[..., :3, :3], w2c[..., :3, 3]
-        out[..., :3, :3] = Rc @ self.R.T
-        out[..., :3, 3] = self.scale * (tc - (Rc @ self.R.T @ self.t[:, None])[..., 0])
+        out[..., :3, :3] = Rc @ R.T
+        out[..., :3, 3] = self.scale * (tc - (Rc @ R.T @ t[:, None])[..., 0])
         return out
 
     def viewmat_to_dataset(self, w2c: Tensor) -> Tensor:
         w2c = w2c.double()
+        R, t = self.R.to(w2c.device), self.t.to(w2c.device)
         out = w2c.clone()
         Rm, tm = w2c[..., :3, :3], w2c[..., :3, 3]
-        out[..., :3, :3] = Rm @ self.R
-        out[..., :3, 3] = tm / self.scale + (Rm @ self.t[:, None])[..., 0]
+        out[..., :3, :3] = Rm @ R
+        out[..., :3, 3] = tm / self.scale + (Rm @ t[:, None])[..., 0]
         return out

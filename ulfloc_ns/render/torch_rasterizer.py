@@ -109,7 +109,9 @@ def _composite_one_camera(
         d = pix[tiles][:, None, :, :] - means2d[g][:, :, None, :]  # [T,K,P,2]
         c = conics[g][:, :, None, :]
         sigma = 0.5 * (c[..., 0] * d[..., 0] ** 2 + c[..., 2] * d[..., 1] ** 2) + c[..., 1] * d[..., 0] * d[..., 1]
-        alpha = torch.clamp_max(opacities[g][:, :, None] * torch.exp(-sigma), ALPHA_MAX)
+        # Clamping before exp keeps masked-out entries finite: exp(-sigma) of a far-off pixel would be inf,
+        # and where() would then pass inf * 0 = NaN back to the parameters.
+        alpha = torch.clamp_max(opacities[g][:, :, None] * torch.exp(-sigma.clamp_min(0)), ALPHA_MAX)
         keep = valid[:, :, None] & (sigma >= 0) & (alpha >= ALPHA_MIN)
         alpha = torch.where(keep, alpha, torch.zeros_like(alpha))
         trans_incl = torch.cumprod(1.0 - alpha, dim=1)  # [T,K,P]

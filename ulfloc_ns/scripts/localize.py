@@ -115,6 +115,11 @@ class Localize:
             task = bar.add_task("localizing", total=len(queries))
             summary = run_queries(loc, queries, self.output_dir, self.thresholds, self.scene_units,
                                   progress=lambda: bar.advance(task))
+        import torch
+
+        if torch.cuda.is_available():
+            summary["peak_gpu_memory_mib"] = torch.cuda.max_memory_allocated() / 2**20
+            (self.output_dir / "summary.json").write_text(json.dumps(summary, indent=1))
         if pictures is not None:
             from ..evaluation.plots import error_curve
 
@@ -227,7 +232,7 @@ def entrypoint() -> None:
     try:
         cmd.main()
     except (DatasetError, LandmarkFileError, PoseFileError, FileNotFoundError) as e:
-        CONSOLE.print(f"[red]ns-localize: error: {e}", highlight=False)
+        print(f"ns-localize: error: {e}", file=sys.stderr)
         sys.exit(1)
 
 

@@ -1,0 +1,86 @@
+"""The whole pipeline on the synthetic scene: trained map -> landmarks -> localization -> evaluation."""
+
+import json
+import shutil
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from ulfloc_ns.evaluation.poses import read_poses
+from ulfloc_ns.scripts.localize import BuildLandmarks, Evaluate, Localize, entrypoint
+
+SCENE_SIZE = 4.0  # the synthetic room is 4 x 4 x 2.5 units
+
+
+@pytest.fixture(scope="module")
+def localized(trained, tmp_path_factory):
+    _, config_path, _ = trained
+    out = tmp_path_factory.mktemp("loc")
+    lm = BuildLandmarks(config_path, output=out / "landmarks.pt", device="cpu").main()
+    loc = Localize(config_path, out / "run", landmarks=lm, device="cpu", pictures=True)
+    loc.settings.refine_iters = 2
+    # 160x120 queries give ~250 keypoints: fewer inliers than the 640-px defaults expect.
+    loc.settings.mutual = True
+    loc.settings.min_inliers = 10
+    return config_path, lm, out / "run", loc.main(), loc
+
+
+def test_coarse_then_refined_accuracy(localized):
+    _, _, run, summary, _ = localized
+    coarse, refined = summary["coarse"], summary["refined"]
+    print(json.dumps(summary, indent=1))
+    assert summary["num_localized"] >= 6, summary["failures"]
+    assert coarse["median_rotation_deg"] < 8.0
+    assert coarse["median_translation_cm"] / 100 < 0.05 * SCENE_SIZE
+    assert refined["median_translation_cm"] < coarse["median_translation_cm"]
+    assert refined["median_rotation_deg"] < coarse["median_rotation_deg"]
+    assert (run / "pictures" / "error_curve.png").is_file() and len(list((run / "pictures").glob("frame_*.png"))) >= 6
+
+
+def test_outputs_round_trip_and_resume(localized):
+    config_path, lm, run, summary, loc = localized
+    results = json.loads((run / "results.json").read_text())
+    poses = read_poses(run / "poses.txt")
+    ok = [r for r in results if r["success"]]
+    assert set(poses) == {r["name"] for r in ok}
+    for r in ok:
+        assert np.abs(poses[r["name"]] - np.array(r["pose_w2c"])).max() < 1e-9
+    assert all(r["failure"] for r in results if not r["success"])  # failures say why, with no pose
+    lines = (run / "results.jsonl").read_text().splitlines()
+    again = loc.main()  # resumes: nothing is recomputed
+    assert (run / "results.jsonl").read_text().splitlines() == lines
+    assert again["refined"] == summary["refined"]
+    ev = Evaluate(run / "poses.txt", load_config=config_path, output=run / "eval.json").main()
+    assert ev["refined"]["median_translation_cm"] == pytest.approx(summary["refined"]["median_translation_cm"])
+
+
+def test_bad_queries_fail_alone(localized, synthetic_root, tmp_path):
+    config_path, lm, _, _, _ = localized
+    q = tmp_path / "queries"
+    q.mkdir()
+    shutil.copy(synthetic_root / "images" / "frame_0005.png", q / "good.png")
+    shutil.copy(synthetic_root / "images" / "frame_0010.png", q / "small.png")
+    (q / "corrupt.png").write_bytes(b"not an image")
+    K = (synthetic_root / "sparse" / "0" / "cameras.txt").read_text().split()[2:]
+    (tmp_path / "intrinsics.txt").write_text(
+        f"good.png PINHOLE {' '.join(K)}\ncorrupt.png PINHOLE {' '.join(K)}\nsmall.png PINHOLE 320 240 {' '.join(K[2:])}\n"
+        "broken.png PINHOLE x\n")
+    summary = Localize(config_path, tmp_path / "out", landmarks=lm, queries=str(q), intrinsics=tmp_path / "intrinsics.txt",
+                       device="cpu").main()
+    fails = summary["failures"]
+    assert summary["num_localized"] == 1 and set(fails) == {"corrupt.png", "small.png", "broken.png"}
+    assert "corrupt.png: cannot read the image" in fails["corrupt.png"]
+    assert "intrinsics say 320x240" in fails["small.png"] and "intrinsics.txt:4" in fails["broken.png"]
+
+
+def test_cli_reports_missing_landmarks_in_one_line(localized, tmp_path, monkeypatch, capsys):
+    config_path = localized[0]
+    monkeypatch.setattr(sys, "argv", ["ns-localize", "localize", "--load-config", str(config_path),
+                                      "--output-dir", str(tmp_path / "o"), "--landmarks", str(tmp_path / "none.pt")])
+    with pytest.raises(SystemExit) as e:
+        entrypoint()
+    assert e.value.code == 1
+    err = capsys.readouterr().err
+    assert "none.pt: no such landmark file" in err and len(err.strip().splitlines()) == 1
