@@ -16,6 +16,30 @@ from torch import Tensor
 from .base import Extractor, Keypoints, nms_topk, sample_descriptors
 
 
+class SuperPointNet(nn.Module):
+    """MagicLeap's SuperPoint architecture, with their parameter names (loads superpoint_v1.pth)."""
+
+    def __init__(self):
+        super().__init__()
+        c1, c2, c3, c4, c5 = 64, 64, 128, 128, 256
+        conv = lambda i, o, k=3: nn.Conv2d(i, o, k, padding=k // 2)  # noqa: E731
+        self.conv1a, self.conv1b = conv(1, c1), conv(c1, c1)
+        self.conv2a, self.conv2b = conv(c1, c2), conv(c2, c2)
+        self.conv3a, self.conv3b = conv(c2, c3), conv(c3, c3)
+        self.conv4a, self.conv4b = conv(c3, c4), conv(c4, c4)
+        self.convPa, self.convPb = conv(c4, c5), conv(c5, 65, 1)
+        self.convDa, self.convDb = conv(c4, c5), conv(c5, 256, 1)
+
+    def forward(self, gray: Tensor):
+        """[B,1,H,W] -> detector logits [B,65,H/8,W/8], raw descriptors [B,256,H/8,W/8]."""
+        relu, pool = F.relu, lambda t: F.max_pool2d(t, 2)
+        x = pool(relu(self.conv1b(relu(self.conv1a(gray)))))
+        x = pool(relu(self.conv2b(relu(self.conv2a(x)))))
+        x = pool(relu(self.conv3b(relu(self.conv3a(x)))))
+        x = relu(self.conv4b(relu(self.conv4a(x))))
+        return self.convPb(relu(self.convPa(x))), self.convDb(relu(self.convDa(x)))
+
+
 class SuperPoint(Extractor):
     name = "superpoint"
     dim = 256
@@ -27,15 +51,8 @@ class SuperPoint(Extractor):
             raise FileNotFoundError(
                 f"SuperPoint weights not found ({weights}); pass --superpoint-weights path/to/superpoint_v1.pth"
             )
-        c1, c2, c3, c4, c5 = 64, 64, 128, 128, 256
-        conv = lambda i, o, k=3: nn.Conv2d(i, o, k, padding=k // 2)  # noqa: E731
-        self.conv1a, self.conv1b = conv(1, c1), conv(c1, c1)
-        self.conv2a, self.conv2b = conv(c1, c2), conv(c2, c2)
-        self.conv3a, self.conv3b = conv(c2, c3), conv(c3, c3)
-        self.conv4a, self.conv4b = conv(c3, c4), conv(c4, c4)
-        self.convPa, self.convPb = conv(c4, c5), conv(c5, 65, 1)
-        self.convDa, self.convDb = conv(c4, c5), conv(c5, 256, 1)
-        self.load_state_dict(torch.load(weights, map_location="cpu"))
+        self.net = SuperPointNet()
+        self.net.load_state_dict(torch.load(weights, map_location="cpu"))
         self.eval()
         self.max_keypoints, self.threshold = max_keypoints, detection_threshold
         self.nms_radius, self.border = nms_radius, border
@@ -44,14 +61,7 @@ class SuperPoint(Extractor):
         H, W = images.shape[-2:]
         x = F.interpolate(images.to(self.device), (max(8, H // 8 * 8), max(8, W // 8 * 8)), mode="bilinear",
                           align_corners=False)
-        x = (0.299 * x[:, :1] + 0.587 * x[:, 1:2] + 0.114 * x[:, 2:3])
-        relu, pool = F.relu, lambda t: F.max_pool2d(t, 2)
-        x = pool(relu(self.conv1b(relu(self.conv1a(x)))))
-        x = pool(relu(self.conv2b(relu(self.conv2a(x)))))
-        x = pool(relu(self.conv3b(relu(self.conv3a(x)))))
-        x = relu(self.conv4b(relu(self.conv4a(x))))
-        semi = self.convPb(relu(self.convPa(x)))
-        return semi, self.convDb(relu(self.convDa(x)))
+        return self.net(0.299 * x[:, :1] + 0.587 * x[:, 1:2] + 0.114 * x[:, 2:3])
 
     @torch.inference_mode()
     def dense(self, images: Tensor, raw: bool = False) -> Tensor:

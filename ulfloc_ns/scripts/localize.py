@@ -175,7 +175,7 @@ class Demo:
 
     output_dir: Path = Path("outputs/demo")
     steps: Optional[int] = None
-    """Training iterations (default: 3000 on a GPU, 600 with the CPU rasterizer)."""
+    """Training iterations (default: 3000 on a GPU, 400 with the CPU rasterizer)."""
     device: Optional[str] = None
 
     def main(self) -> dict:
@@ -186,7 +186,7 @@ class Demo:
         from ..training import make_config, train
 
         device = self.device or ("cuda" if torch.cuda.is_available() else "cpu")
-        steps = self.steps or (3000 if device.startswith("cuda") else 600)
+        steps = self.steps or (3000 if device.startswith("cuda") else 400)
         t0 = time.perf_counter()
         CONSOLE.rule("1/4 synthetic scene")
         scene_dir = write_scene(generate(SyntheticConfig()), self.output_dir / "scene")
@@ -197,7 +197,9 @@ class Demo:
         CONSOLE.rule("3/4 landmarks")
         BuildLandmarks(config_path, device=device).main()
         CONSOLE.rule("4/4 localization")
-        summary = Localize(config_path, self.output_dir / "localization", device=device).main()
+        # 160x120 queries have ~250 keypoints: mutual matches and a lower inlier floor than at 640 px.
+        settings = LocalizeConfig(mutual=True, min_inliers=10, refine_iters=2)
+        summary = Localize(config_path, self.output_dir / "localization", settings=settings, device=device).main()
         CONSOLE.print(f"demo finished in {time.perf_counter() - t0:.0f} s; run: {config_path.parent}")
         return summary
 

@@ -1,0 +1,43 @@
+"""The extractor interface: shapes, conventions, and clear errors."""
+
+import pytest
+import torch
+
+from ulfloc_ns.features import load_extractor
+from ulfloc_ns.features.superpoint import SuperPointNet
+
+
+def image(synthetic_scene, i=3):
+    return torch.from_numpy(synthetic_scene.images[i]).permute(2, 0, 1).float() / 255
+
+
+def test_xfeat_keypoints_descriptors_dense(synthetic_scene):
+    x = load_extractor("xfeat", max_keypoints=100)
+    img = image(synthetic_scene)
+    kp = x.detect(img)
+    assert 0 < len(kp.keypoints) <= 100 and kp.descriptors.shape == (len(kp.keypoints), 64)
+    assert torch.allclose(kp.descriptors.norm(dim=-1), torch.ones(len(kp.keypoints)), atol=1e-4)
+    assert (kp.keypoints >= 0).all() and (kp.keypoints[:, 0] <= 160).all() and (kp.keypoints[:, 1] <= 120).all()
+    assert (kp.scores[:-1] >= kp.scores[1:]).all()
+    dense = x.dense(torch.nn.functional.interpolate(img[None], (128, 160)))
+    assert dense.shape == (1, 64, 16, 20)
+    assert torch.allclose(dense.norm(dim=1), torch.ones(1, 16, 20), atol=1e-4)
+
+
+def test_superpoint_needs_weights_and_loads_them(tmp_path, synthetic_scene):
+    with pytest.raises(FileNotFoundError, match="--superpoint-weights"):
+        load_extractor("superpoint", superpoint_weights=tmp_path / "missing.pth")
+    # A state dict with MagicLeap's layout (random values here) loads and runs through the interface.
+    torch.save(SuperPointNet().state_dict(), tmp_path / "sp.pth")
+    sp = load_extractor("superpoint", max_keypoints=50, superpoint_weights=tmp_path / "sp.pth")
+    kp = sp.detect(image(synthetic_scene))
+    assert kp.descriptors.shape[1] == 256 and len(kp.keypoints) <= 50
+    assert sp.dense(image(synthetic_scene)[None]).shape == (1, 256, 15, 20)
+
+
+def test_sift_is_sparse_only(synthetic_scene):
+    s = load_extractor("sift")
+    kp = s.detect(image(synthetic_scene))
+    assert len(kp.keypoints) > 20 and kp.descriptors.shape[1] == 128
+    with pytest.raises(ValueError, match="SIFT has no dense descriptors"):
+        s.dense(image(synthetic_scene)[None])
