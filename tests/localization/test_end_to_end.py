@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from ulfloc_ns.evaluation.poses import read_poses
-from ulfloc_ns.scripts.localize import BuildLandmarks, Evaluate, Localize, entrypoint
+from ulfloc_ns.scripts.localize import BuildLandmarks, Consistency, Evaluate, Localize, entrypoint
 
 SCENE_SIZE = 4.0  # the synthetic room is 4 x 4 x 2.5 units
 
@@ -84,3 +84,12 @@ def test_cli_reports_missing_landmarks_in_one_line(localized, tmp_path, monkeypa
     assert e.value.code == 1
     err = capsys.readouterr().err
     assert "none.pt: no such landmark file" in err and len(err.strip().splitlines()) == 1
+
+
+def test_feature_consistency_diagnostic(localized, tmp_path):
+    config_path, lm, _, _, _ = localized
+    summary = Consistency(config_path, tmp_path, landmarks=lm, device="cpu").main()
+    assert (tmp_path / "consistency.png").is_file()
+    assert summary["gwff"]["landmarks"] > 100
+    # Each fused descriptor is a (weighted) mean of the view features it is compared with.
+    assert 0 < summary["gwff"]["median"] < 0.5 and 0 < summary["mean"]["median"] < 0.5

@@ -43,3 +43,18 @@ def error_curve(results: List[dict], path: Path, scene_units: bool = False) -> N
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def consistency_histogram(values: dict, path: Path) -> None:
+    """Histograms of the feature-consistency D(g) per fusion method ({name: [L] array})."""
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for name, v in values.items():
+        v = v[np.isfinite(v)]
+        ax.hist(v, bins=50, range=(0, 1), alpha=0.5, label=f"{name} (median {np.median(v):.3f})")
+    ax.set_xlabel("D(g) = 1 - mean cosine to the view features")
+    ax.set_ylabel("landmarks")
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -13,7 +13,7 @@ from torch import Tensor
 
 from ..features import Extractor, FeatureName, load_extractor
 from ..render.geometry import SimilarityTransform, opengl_c2w_to_viewmat
-from .fusion import fuse, smallest_axis
+from .fusion import consistency, fuse, smallest_axis
 from .io import Landmarks
 from .sampling import SamplingMethod, consensus_select, farthest_point_select, keypoint_votes, random_select
 from .views import View
@@ -126,3 +126,32 @@ def build_landmarks(tm, cfg: LandmarkConfig, device: Optional[str] = None, progr
         gaussian_ids=out["ids"].cpu(),
         info=info,
     )
+
+
+def consistency_report(tm, landmarks: Landmarks, device: Optional[str] = None, superpoint_weights=None) -> dict:
+    """The paper's feature-consistency diagnostic over the training views, for GWFF and for the uniform
+    mean on the same landmarks: D(g) = 1 - mean_views <f_g, F(I)[u,v]> (lower is more consistent).
+
+    Returns:
+        {"gwff": [L] values, "mean": [L] values} as numpy arrays (NaN where no view sees a landmark).
+    """
+    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    info = landmarks.info
+    extractor = load_extractor(info.get("features", "xfeat"), 1, superpoint_weights, device)
+    model = tm.model.to(device)
+    ids = landmarks.gaussian_ids.to(device)
+    vis_kw = {"depth_tol": info.get("depth_tol", 0.05)}
+    views = RenderedViews(tm, device)
+
+    def with_dense() -> Iterator:
+        for v in views:
+            yield v, extractor.dense(v.image[None])[0]
+
+    out = {}
+    with torch.no_grad():
+        pts = model.means[ids]
+        normals = smallest_axis(model.quats[ids], torch.exp(model.scales[ids]))
+        for name, weighted in (("gwff", True), ("mean", False)):
+            desc, _, _ = fuse(pts, normals, with_dense(), weighted, **vis_kw)
+            out[name] = consistency(desc, pts, with_dense(), **vis_kw).cpu().numpy()
+    return out

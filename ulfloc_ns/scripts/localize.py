@@ -68,6 +68,37 @@ class BuildLandmarks:
 
 
 @dataclass
+class Consistency:
+    """The feature-consistency diagnostic of a landmark file: GWFF against the uniform mean (PNG + JSON)."""
+
+    load_config: Path
+    output_dir: Path
+    landmarks: Optional[Path] = None
+    superpoint_weights: Optional[Path] = None
+    device: Optional[str] = None
+    data: Optional[Path] = None
+
+    def main(self) -> dict:
+        import numpy as np
+
+        from ..evaluation.plots import consistency_histogram
+        from ..landmarks.build import consistency_report
+        from ..landmarks.io import Landmarks
+        from ..loading import load_map
+
+        lm = Landmarks.load(self.landmarks or _default_landmarks(self.load_config))
+        values = consistency_report(load_map(self.load_config, self.device, self.data), lm, self.device,
+                                    self.superpoint_weights)
+        summary = {k: {"mean": float(np.nanmean(v)), "median": float(np.nanmedian(v)),
+                       "landmarks": int(np.isfinite(v).sum())} for k, v in values.items()}
+        self.output_dir.mkdir(parents=True, exist_ok=True)
+        (self.output_dir / "consistency.json").write_text(json.dumps(summary, indent=1))
+        consistency_histogram(values, self.output_dir / "consistency.png")
+        CONSOLE.print(summary)
+        return summary
+
+
+@dataclass
 class Localize:
     """Localize queries: coarse PnP against the landmarks, then render-and-match refinement."""
 
@@ -222,7 +253,8 @@ def print_summary(summary: dict, where: Path) -> None:
     CONSOLE.print(f"outputs in {where}")
 
 
-COMMANDS = {"build-landmarks": BuildLandmarks, "localize": Localize, "evaluate": Evaluate, "demo": Demo}
+COMMANDS = {"build-landmarks": BuildLandmarks, "localize": Localize, "evaluate": Evaluate, "consistency": Consistency,
+            "demo": Demo}
 
 
 def entrypoint() -> None:
