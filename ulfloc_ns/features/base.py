@@ -23,7 +23,6 @@ class Keypoints:
 class Extractor(torch.nn.Module):
     name: str = ""
     dim: int = 0
-    has_dense: bool = True
     has_learned_fine: bool = False
 
     def detect(self, image: Tensor) -> Keypoints:

@@ -14,7 +14,6 @@ from .base import Extractor, Keypoints
 class Sift(Extractor):
     name = "sift"
     dim = 128
-    has_dense = False
 
     def __init__(self, max_keypoints: int = 2048):
         super().__init__()

@@ -10,9 +10,6 @@ import torch.nn.functional as F
 from scipy.spatial.transform import Rotation
 from torch import Tensor
 
-# nerfstudio cameras are OpenGL (x right, y up, looking along -z); the core is OpenCV (y down, z forward).
-_GL_TO_CV = np.diag([1.0, -1.0, -1.0])
-
 
 def opengl_c2w_to_viewmat(c2w: Tensor) -> Tensor:
     """[...,3,4] OpenGL camera-to-world -> [...,4,4] OpenCV world-to-camera."""
@@ -23,12 +20,6 @@ def opengl_c2w_to_viewmat(c2w: Tensor) -> Tensor:
     view[..., :3, 3:4] = -R.transpose(-1, -2) @ t
     view[..., 3, 3] = 1.0
     return view
-
-
-def viewmat_to_opengl_c2w(viewmat: Tensor) -> Tensor:
-    """[...,4,4] OpenCV world-to-camera -> [...,3,4] OpenGL camera-to-world."""
-    c2w = torch.linalg.inv(viewmat)[..., :3, :]
-    return torch.cat([c2w[..., :, :1], -c2w[..., :, 1:3], c2w[..., :, 3:]], dim=-1)
 
 
 def qvec_to_rotmat(q: np.ndarray) -> np.ndarray:
@@ -90,10 +81,6 @@ class SimilarityTransform:
         self.R = transform[:3, :3].double()
         self.t = transform[:3, 3].double()
         self.scale = float(scale)
-
-    def points_to_model(self, x: Tensor) -> Tensor:
-        R, t = self.R.to(x.device), self.t.to(x.device)
-        return (self.scale * (x.double() @ R.T + t)).to(x.dtype)
 
     def points_to_dataset(self, x: Tensor) -> Tensor:
         R, t = self.R.to(x.device), self.t.to(x.device)
