@@ -59,3 +59,18 @@ def test_distorted_camera_is_undistorted_once_for_all_splits(synthetic_root, syn
     assert torch.equal(train.cameras.fx[0], test.cameras.fx[0]) and torch.equal(train.cameras.cx[0], test.cameras.cx[0])
     assert all(str(p).startswith(str(tmp_path / "cache")) for p in train.image_filenames + test.image_filenames)
     assert not torch.isclose(train.cameras.fx[0, 0], torch.tensor(K[0, 0], dtype=torch.float32))
+
+
+def test_scene_without_points_gets_triangulated_seeds(synthetic_root, synthetic_scene, tmp_path):
+    root = tmp_path / "nopoints"
+    shutil.copytree(synthetic_root, root)
+    (root / "sparse" / "0" / "points3D.txt").write_text("")
+    parser = PosedColmapDataParserConfig(data=root, cache_dir=tmp_path / "cache").setup()
+    xyz, rgb = parser.seed_points
+    assert len(xyz) > 500 and rgb.dtype == np.uint8
+    # Triangulated from exact poses they lie near the surfaces. At 160x120 (f = 130 px) a 1-px error at a
+    # few degrees of triangulation angle is several cm of depth, hence the loose bound (random: ~0.5).
+    d = torch.cdist(torch.from_numpy(xyz).float(), synthetic_scene.gaussians.means).min(dim=1).values
+    assert float(d.median()) < 0.1, float(d.median())
+    assert len(parser.get_dataparser_outputs("train").metadata["points3D_xyz"]) == len(xyz)
+    assert list((tmp_path / "cache").glob("seeds-*.npz"))

@@ -118,6 +118,9 @@ class UlflocDataParserConfig(DataParserConfig):
     auto_scale_poses: bool = True
     cache_dir: Optional[Path] = None
     """Where undistorted/downscaled images go (default ~/.cache/ulfloc_ns/<hash of the data path>)."""
+    triangulate_seeds: bool = True
+    """Without SfM points or depth, triangulate SIFT matches of neighbouring training views with the
+    known poses (cached); otherwise the 3DGS starts from random points."""
 
 
 class UlflocDataParser(DataParser):
@@ -168,6 +171,29 @@ class UlflocDataParser(DataParser):
         return out[0], out[1], K, w, h
 
     @cached_property
+    def seed_points(self) -> Tuple[np.ndarray, np.ndarray]:
+        """The dataset's points, else triangulated ones (cached in the cache folder), else none."""
+        if self.frames.points_xyz is not None and len(self.frames.points_xyz) > 0:
+            return self.frames.points_xyz, self.frames.points_rgb
+        if not self.config.triangulate_seeds:
+            return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+        from .triangulate import triangulate_pairs
+
+        cache = self.cache_root / f"seeds-d{self.config.downscale_factor}-s{self.config.train_stride}.npz"
+        if cache.is_file():
+            z = np.load(cache)
+            return z["xyz"], z["rgb"]
+        prepared = [self.prepare(f) for f in self.frames.train]
+        images = [cv2.cvtColor(cv2.imread(str(p[0])), cv2.COLOR_BGR2RGB) for p in prepared]
+        xyz, rgb = triangulate_pairs(images, [p[2] for p in prepared], [f.w2c for f in self.frames.train])
+        CONSOLE.print(f"{self.config.data}: {len(xyz)} seed points triangulated from the training views")
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        tmp = cache.with_name(f".tmp-{os.getpid()}-{cache.name}")
+        np.savez(tmp, xyz=xyz, rgb=rgb)
+        os.replace(tmp, cache)
+        return xyz, rgb
+
+    @cached_property
     def normalisation(self) -> Tuple[torch.Tensor, float]:
         """(transform [3,4], scale) fitted on the training poses only."""
         c2w = torch.from_numpy(np.stack([opencv_to_opengl_c2w(f.w2c) for f in self.frames.train])).float()
@@ -201,11 +227,11 @@ class UlflocDataParser(DataParser):
             camera_type=CameraType.PERSPECTIVE,
         )
         metadata = {"names": [f.name for f in frames]}
-        pts = self.frames.points_xyz
-        if pts is not None and len(pts) > 0:
+        pts, rgb = self.seed_points
+        if len(pts) > 0:
             p = torch.from_numpy(pts).float()
             metadata["points3D_xyz"] = scale * (p @ transform[:, :3].T + transform[:, 3])
-            metadata["points3D_rgb"] = torch.from_numpy(self.frames.points_rgb).to(torch.uint8)
+            metadata["points3D_rgb"] = torch.from_numpy(rgb).to(torch.uint8)
         elif split == "train":
             CONSOLE.print(f"[yellow]{self.config.data}: no seed points; the 3DGS starts from random points")
         masks = [p[1] for p in prepared]
