@@ -1,6 +1,5 @@
 """Landmarks on the synthetic scene's ground-truth Gaussians (no training needed)."""
 
-import numpy as np
 import pytest
 import torch
 
@@ -10,7 +9,6 @@ from ulfloc_ns.landmarks.fusion import fuse, smallest_axis, view_weights
 from ulfloc_ns.landmarks.io import LandmarkFileError, Landmarks
 from ulfloc_ns.landmarks.sampling import consensus_select, nearest_keypoint_distance
 from ulfloc_ns.landmarks.views import View, visible
-from ulfloc_ns.render.geometry import sample_map
 
 
 def make_views(scene, ids):

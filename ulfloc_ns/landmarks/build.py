@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import Iterator, Literal, Optional, Sequence
 
 import cv2
-import numpy as np
 import torch
 from torch import Tensor
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Optional, Tuple
 
-import torch
 from torch import Tensor
 
 from ..render.geometry import project_points
