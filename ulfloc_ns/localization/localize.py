@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
+from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
 
 from ..dataparsers.base import DatasetError, undistort
 from ..dataparsers.posed_colmap import opencv_distortion
@@ -62,6 +63,7 @@ class Query:
     K: np.ndarray  # [3,3] pinhole
     gt_w2c: Optional[np.ndarray] = None
     error: Optional[str] = None  # why the query cannot be used
+    path: Optional[Path] = None
 
 
 def _to_list(T: Optional[np.ndarray]):
@@ -183,16 +185,16 @@ def read_image_rgb(path: Path) -> Optional[np.ndarray]:
     return None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def split_queries(tm, split: str = "test") -> Iterator[Query]:
-    """The dataparser's split as queries (undistorted images, pinhole K, ground truth in the dataset frame)."""
-    outputs = tm.split_outputs(split)
+def split_queries(outputs: DataparserOutputs) -> Iterator[Query]:
+    """A dataparser split as queries (undistorted images, pinhole K, ground truth in the dataset frame)."""
     c2w = outputs.transform_poses_to_original_space(outputs.cameras.camera_to_worlds, "opencv").double().numpy()
     Ks = outputs.cameras.get_intrinsics_matrices().double().numpy()
     for name, path, P, K in zip(outputs.metadata["names"], outputs.image_filenames, c2w, Ks):
         T = np.eye(4)
         T[:3] = P
         img = read_image_rgb(path)
-        yield Query(name, img, K, np.linalg.inv(T), None if img is not None else f"{path}: cannot read the image")
+        yield Query(name, img, K, np.linalg.inv(T), None if img is not None else f"{path}: cannot read the image",
+                    Path(path))
 
 
 def folder_queries(folder: Path, intrinsics: Path) -> Iterator[Query]:
@@ -279,9 +281,9 @@ def summarize_results(results: List[dict], thresholds: str, scene_units: bool) -
     unit_scale, unit = (1.0, "units") if scene_units else (100.0, "cm")
     thr = THRESHOLDS[thresholds]
     out = {}
-    if results and all("gt_w2c" in r for r in results):
-        out["refined"] = summarize([tuple(r["error"]) if r["success"] else None for r in results], thr, unit_scale, unit)
-        out["coarse"] = summarize([tuple(r["error_coarse"]) if r["success"] else None for r in results], thr, unit_scale, unit)
+    for stage, key in (("refined", "error"), ("coarse", "error_coarse")):  # the peer has no coarse stage
+        if results and all("gt_w2c" in r for r in results) and all(key in r for r in results if r["success"]):
+            out[stage] = summarize([tuple(r[key]) if r["success"] else None for r in results], thr, unit_scale, unit)
     times = [r["timing_s"]["total"] for r in results if r.get("timing_s", {}).get("total")]
     out.update(num_queries=len(results), num_localized=sum(r["success"] for r in results),
                seconds_per_query=float(np.mean(times)) if times else None,

@@ -137,7 +137,7 @@ class Localize:
         pictures = self.output_dir / "pictures" if self.pictures else None
         loc = Localizer(lm, ext, self.settings, tm.model, frame, pictures)
         if self.queries == "test":
-            queries = list(split_queries(tm))
+            queries = list(split_queries(tm.split_outputs("test")))
         else:
             if self.intrinsics is None:
                 raise DatasetError(f"{self.queries}: a query folder needs --intrinsics")
@@ -187,7 +187,8 @@ class Evaluate:
             from ..loading import load_map
             from ..localization.localize import split_queries
 
-            gt = {q.name: q.gt_w2c for q in split_queries(load_map(self.load_config, "cpu", self.data))}
+            outputs = load_map(self.load_config, "cpu", self.data).split_outputs("test")
+            gt = {q.name: q.gt_w2c for q in split_queries(outputs)}
         else:
             raise DatasetError("evaluate needs --gt or --load-config for the ground truth")
         unit_scale, unit = (1.0, "units") if self.scene_units else (100.0, "cm")
