@@ -2,6 +2,7 @@
 
 import json
 import shutil
+import subprocess
 import sys
 
 import numpy as np
@@ -92,3 +93,29 @@ def test_feature_consistency_diagnostic(localized, tmp_path):
     assert summary["gwff"]["landmarks"] > 100
     # Each fused descriptor is a (weighted) mean of the view features it is compared with.
     assert 0 < summary["gwff"]["median"] < 0.5 and 0 < summary["mean"]["median"] < 0.5
+
+
+def test_torchrun_shards_merge_to_single_process_outputs(localized, tmp_path):
+    """Two gloo processes on the CPU, each localizing half of the queries, give rank 0 the same outputs
+    as the single-process run."""
+    config_path, lm, run, _, _ = localized
+    out = tmp_path / "sharded"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+           "-m", "ulfloc_ns.scripts.localize", "localize", "--load-config", str(config_path), "--landmarks", str(lm),
+           "--output-dir", str(out), "--device", "cpu", "--refine-iters", "2", "--mutual", "--min-inliers", "10"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    single, merged = json.loads((run / "results.json").read_text()), json.loads((out / "results.json").read_text())
+    assert [r["name"] for r in merged] == [r["name"] for r in single]
+    assert [r["success"] for r in merged] == [r["success"] for r in single]
+    a, b = read_poses(run / "poses.txt"), read_poses(out / "poses.txt")
+    assert list(a) == list(b)
+    for name in a:  # float32 features under 1 thread per process instead of 2: equal to ~1e-7
+        assert np.abs(a[name] - b[name]).max() < 1e-5, name
+    assert sorted(p.name for p in out.glob("results*")) == ["results.json", "results.jsonl"]
+    assert len((out / "results.jsonl").read_text().splitlines()) == len(single)
+    s1, s2 = json.loads((run / "summary.json").read_text()), json.loads((out / "summary.json").read_text())
+    for stage in ("coarse", "refined"):
+        assert s2[stage]["recall"] == s1[stage]["recall"]
+        for key in ("median_translation_cm", "median_rotation_deg"):
+            assert s2[stage][key] == pytest.approx(s1[stage][key], rel=1e-6)

@@ -16,7 +16,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, Iterable, Iterator, List, Literal, Optional
+from typing import Dict, Iterable, Iterator, List, Literal, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -32,6 +32,7 @@ from ..features import Extractor
 from ..landmarks.io import Landmarks
 from ..render.geometry import SimilarityTransform, scale_intrinsics
 from .coarse import match_landmarks
+from .distributed import Shard
 from .pnp import count_inliers, solve_pnp
 from .refine import DenseMatchConfig, dense_matches, lift
 
@@ -64,6 +65,7 @@ class Query:
     gt_w2c: Optional[np.ndarray] = None
     error: Optional[str] = None  # why the query cannot be used
     path: Optional[Path] = None
+    index: int = 0  # position in the full query list (the order of the outputs)
 
 
 def _to_list(T: Optional[np.ndarray]):
@@ -185,53 +187,61 @@ def read_image_rgb(path: Path) -> Optional[np.ndarray]:
     return None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def split_queries(outputs: DataparserOutputs) -> Iterator[Query]:
-    """A dataparser split as queries (undistorted images, pinhole K, ground truth in the dataset frame)."""
+def split_queries(outputs: DataparserOutputs, shard: Shard = Shard()) -> Iterator[Query]:
+    """A dataparser split as queries (undistorted images, pinhole K, ground truth in the dataset frame);
+    only the shard's images are read."""
     c2w = outputs.transform_poses_to_original_space(outputs.cameras.camera_to_worlds, "opencv").double().numpy()
     Ks = outputs.cameras.get_intrinsics_matrices().double().numpy()
-    for name, path, P, K in zip(outputs.metadata["names"], outputs.image_filenames, c2w, Ks):
+    for i, (name, path, P, K) in enumerate(zip(outputs.metadata["names"], outputs.image_filenames, c2w, Ks)):
+        if not shard.takes(i):
+            continue
         T = np.eye(4)
         T[:3] = P
         img = read_image_rgb(path)
         yield Query(name, img, K, np.linalg.inv(T), None if img is not None else f"{path}: cannot read the image",
-                    Path(path))
+                    Path(path), i)
 
 
-def folder_queries(folder: Path, intrinsics: Path) -> Iterator[Query]:
+def _folder_query(folder: Path, line: str, where: str) -> Query:
+    parts = line.split()
+    try:
+        name, model, W, H = parts[0], parts[1], int(parts[2]), int(parts[3])
+        params = np.array([float(v) for v in parts[4:]])
+        f = params[:2] if model in ("PINHOLE", "OPENCV", "FULL_OPENCV") else params[:1].repeat(2)
+        c = params[2:4] if model in ("PINHOLE", "OPENCV", "FULL_OPENCV") else params[1:3]
+        K = np.array([[f[0], 0, c[0]], [0, f[1], c[1]], [0, 0, 1.0]])
+        dist = opencv_distortion(model, params, where)
+    except (ValueError, IndexError) as e:
+        return Query(parts[0], None, np.eye(3), error=f"{where}: malformed intrinsics ({e})")
+    except DatasetError as e:
+        return Query(name, None, np.eye(3), error=str(e))
+    img = read_image_rgb(folder / name)
+    if img is None:
+        return Query(name, None, K, error=f"{folder / name}: cannot read the image")
+    if img.shape[:2] != (H, W):
+        return Query(name, None, K, error=f"{where}: intrinsics say {W}x{H}, {folder / name} is {img.shape[1]}x{img.shape[0]}")
+    img, K = undistort(img, K, dist)
+    return Query(name, img, K)
+
+
+def folder_queries(folder: Path, intrinsics: Path, shard: Shard = Shard()) -> Iterator[Query]:
     """Images of a folder with hloc's `name MODEL W H params...` intrinsics lines; undistorted here."""
     if not intrinsics.is_file():
         raise DatasetError(f"{intrinsics}: no such intrinsics file")
-    for i, line in enumerate(intrinsics.read_text().splitlines()):
-        if not line.strip() or line.startswith("#"):
-            continue
-        where = f"{intrinsics}:{i + 1}"
-        parts = line.split()
-        try:
-            name, model, W, H = parts[0], parts[1], int(parts[2]), int(parts[3])
-            params = np.array([float(v) for v in parts[4:]])
-            f = params[:2] if model in ("PINHOLE", "OPENCV", "FULL_OPENCV") else params[:1].repeat(2)
-            c = params[2:4] if model in ("PINHOLE", "OPENCV", "FULL_OPENCV") else params[1:3]
-            K = np.array([[f[0], 0, c[0]], [0, f[1], c[1]], [0, 0, 1.0]])
-            dist = opencv_distortion(model, params, where)
-        except (ValueError, IndexError) as e:
-            yield Query(parts[0] if parts else f"line{i + 1}", None, np.eye(3), error=f"{where}: malformed intrinsics ({e})")
-            continue
-        except DatasetError as e:
-            yield Query(name, None, np.eye(3), error=str(e))
-            continue
-        img = read_image_rgb(folder / name)
-        if img is None:
-            yield Query(name, None, K, error=f"{folder / name}: cannot read the image")
-        elif img.shape[:2] != (H, W):
-            yield Query(name, None, K, error=f"{where}: intrinsics say {W}x{H}, {folder / name} is {img.shape[1]}x{img.shape[0]}")
-        else:
-            img, K = undistort(img, K, dist)
-            yield Query(name, img, K)
+    lines = [(i, ln) for i, ln in enumerate(intrinsics.read_text().splitlines()) if ln.strip() and not ln.startswith("#")]
+    for j, (i, line) in enumerate(lines):
+        if shard.takes(j):
+            q = _folder_query(folder, line, f"{intrinsics}:{i + 1}")
+            q.index = j
+            yield q
 
 
-def _read_done(path: Path) -> Dict[str, dict]:
+def _read_done(output_dir: Path) -> Dict[str, dict]:
+    """Finished queries of every earlier run in `output_dir`, single-process or sharded."""
     done = {}
-    if path.is_file():
+    for path in [output_dir / "results.jsonl", *sorted(output_dir.glob("results.rank*.jsonl"))]:
+        if not path.is_file():
+            continue
         for line in path.read_text().splitlines():
             try:
                 r = json.loads(line)
@@ -249,19 +259,23 @@ def _atomic_json(path: Path, obj) -> None:
 
 def run_queries(localizer: Localizer, queries: Iterable[Query], output_dir: Path,
                 thresholds: Literal["indoor", "outdoor"] = "indoor", scene_units: bool = False,
-                progress=None) -> dict:
-    """Localizes every query not already in `output_dir/results.jsonl`, then writes the outputs.
+                progress=None, shard: Shard = Shard()) -> Optional[dict]:
+    """Localizes every query not already finished in `output_dir`, then writes the outputs.
+
+    Under torchrun `queries` is this process's shard: each process appends to its own
+    `results.rank<r>.jsonl`; rank 0 then merges every file into the outputs a single process writes
+    (results.jsonl among them) and removes the per-rank files.
 
     Returns:
-        the summary (also in summary.json).
+        the summary (also in summary.json); None on ranks other than 0.
     """
     output_dir.mkdir(parents=True, exist_ok=True)
-    log = output_dir / "results.jsonl"
-    done = _read_done(log)
-    order: List[str] = []
+    done = _read_done(output_dir)
+    log = output_dir / ("results.jsonl" if shard.world_size == 1 else f"results.rank{shard.rank}.jsonl")
+    order: List[Tuple[int, str]] = []
     with log.open("a") as f:
         for q in queries:
-            order.append(q.name)
+            order.append((q.index, q.name))
             if q.name not in done:
                 done[q.name] = localizer.localize(q)
                 f.write(json.dumps(done[q.name]) + "\n")
@@ -269,7 +283,18 @@ def run_queries(localizer: Localizer, queries: Iterable[Query], output_dir: Path
                 os.fsync(f.fileno())
             if progress:
                 progress()
-    results = [done[n] for n in order]
+    names = shard.gather_order(order)
+    if names is None:
+        return None
+    if shard.world_size > 1:
+        done = _read_done(output_dir)
+    results = [done[n] for n in names]
+    if shard.world_size > 1:
+        tmp = output_dir / f".tmp-{os.getpid()}-results.jsonl"
+        tmp.write_text("".join(json.dumps(r) + "\n" for r in results))
+        os.replace(tmp, output_dir / "results.jsonl")
+        for part in output_dir.glob("results.rank*.jsonl"):
+            part.unlink()
     write_poses(output_dir / "poses.txt", {r["name"]: np.array(r["pose_w2c"]) for r in results if r["success"]})
     _atomic_json(output_dir / "results.json", results)
     summary = summarize_results(results, thresholds, scene_units)

@@ -2,6 +2,7 @@
 
     ns-localize build-landmarks --load-config outputs/.../config.yml [--features xfeat] [--num-landmarks 20000]
     ns-localize localize --load-config outputs/.../config.yml [--queries test | --queries DIR --intrinsics FILE] --output-dir DIR
+    torchrun --nproc-per-node 4 -m ulfloc_ns.scripts.localize localize ...   (queries sharded over 4 GPUs)
     ns-localize evaluate --poses DIR/poses.txt --load-config outputs/.../config.yml
     ns-localize demo
 """
@@ -121,35 +122,42 @@ class Localize:
     device: Optional[str] = None
     data: Optional[Path] = None
 
-    def main(self) -> dict:
+    def main(self) -> Optional[dict]:
+        """Under torchrun each process takes a shard of the queries on its own GPU (LOCAL_RANK) and rank 0
+        writes the merged outputs; other ranks return None."""
+        import torch
+
         from ..dataparsers.base import DatasetError
         from ..features import load_extractor
         from ..landmarks.io import Landmarks
         from ..loading import load_map
+        from ..localization.distributed import Shard
         from ..localization.localize import Localizer, folder_queries, run_queries, split_queries
         from ..render.geometry import SimilarityTransform
 
+        shard = Shard.from_env()
+        device = self.device or (f"cuda:{shard.local_rank}" if torch.cuda.is_available() else "cpu")
         lm = Landmarks.load(self.landmarks or _default_landmarks(self.load_config))
-        tm = load_map(self.load_config, self.device, self.data)
-        device = str(tm.model.device)
+        tm = load_map(self.load_config, device, self.data)
         ext = load_extractor(lm.info.get("features", "xfeat"), self.settings.num_keypoints, self.superpoint_weights, device)
         frame = SimilarityTransform(tm.train_outputs.dataparser_transform, tm.train_outputs.dataparser_scale)
         pictures = self.output_dir / "pictures" if self.pictures else None
         loc = Localizer(lm, ext, self.settings, tm.model, frame, pictures)
         if self.queries == "test":
-            queries = list(split_queries(tm.split_outputs("test")))
+            queries = list(split_queries(tm.split_outputs("test"), shard))
         else:
             if self.intrinsics is None:
                 raise DatasetError(f"{self.queries}: a query folder needs --intrinsics")
-            queries = list(folder_queries(Path(self.queries), self.intrinsics))
+            queries = list(folder_queries(Path(self.queries), self.intrinsics, shard))
         with _progress() as bar:
-            task = bar.add_task("localizing", total=len(queries))
+            task = bar.add_task(f"localizing (process {shard.rank + 1} of {shard.world_size})", total=len(queries))
             summary = run_queries(loc, queries, self.output_dir, self.thresholds, self.scene_units,
-                                  progress=lambda: bar.advance(task))
-        import torch
-
-        if torch.cuda.is_available():
-            summary["peak_gpu_memory_mib"] = torch.cuda.max_memory_allocated() / 2**20
+                                  progress=lambda: bar.advance(task), shard=shard)
+        shard.close()
+        if summary is None:
+            return None
+        if device.startswith("cuda"):
+            summary["peak_gpu_memory_mib"] = torch.cuda.max_memory_allocated(device) / 2**20
             (self.output_dir / "summary.json").write_text(json.dumps(summary, indent=1))
         if pictures is not None:
             from ..evaluation.plots import error_curve
