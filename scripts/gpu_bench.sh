@@ -16,7 +16,7 @@ python3 scripts/benchmark.py --out .bench/fox --steps "${FOX_STEPS:-30000}" --sc
   posed-colmap-data --data .data/fox2 --cache-dir .bench/cache-fox
 stamp fox
 for s in Herz-Jesus-P25 castle-P30; do
-  python3 scripts/benchmark.py --out ".bench/$s" --steps "${STRECHA_STEPS:-10000}" --thresholds outdoor "${STAGES[@]}" \
+  python3 scripts/benchmark.py --out ".bench/$s" --steps "${STRECHA_STEPS:-7000}" --thresholds outdoor "${STAGES[@]}" \
     posed-colmap-data --data ".data/$s" --test-list splits/test_every4.txt --cache-dir ".bench/cache-$s"
   stamp "$s"
 done
