@@ -186,10 +186,9 @@ def stage_localize(b: Benchmark, res: Results, tm) -> None:
     from ulfloc_ns.features import load_extractor
     from ulfloc_ns.landmarks.io import Landmarks
     from ulfloc_ns.localization.localize import LocalizeConfig, Localizer, run_queries, split_queries
-    from ulfloc_ns.render.geometry import SimilarityTransform
 
     queries = list(split_queries(tm.split_outputs("test")))
-    frame = SimilarityTransform(tm.train_outputs.dataparser_transform, tm.train_outputs.dataparser_scale)
+    extractors = {}  # one per feature type: every variant uses the same weights
     variants = LOCALIZE_VARIANTS if b.ablations else {"ulfloc": LOCALIZE_VARIANTS["ulfloc"]}
     for name, (lm_name, iters, use_lgcv) in variants.items():
         if res.get("localize", name) is not None:
@@ -197,8 +196,10 @@ def stage_localize(b: Benchmark, res: Results, tm) -> None:
         lm = Landmarks.load(b.out / "landmarks" / f"{lm_name}.pt")
         cfg = LocalizeConfig(refine_iters=iters, refine_long_edge=b.refine_long_edge)
         cfg.dense.use_lgcv = use_lgcv
-        ext = load_extractor(lm.info.get("features", "xfeat"), cfg.num_keypoints, device=b.device)
-        loc = Localizer(lm, ext, cfg, tm.model, frame)
+        features = lm.info.get("features", "xfeat")
+        if features not in extractors:
+            extractors[features] = load_extractor(features, cfg.num_keypoints, device=b.device)
+        loc = Localizer(lm, extractors[features], cfg, tm.model, tm.frame)
         loc.localize(queries[0])  # warm-up (kernels, cuDNN autotuning) outside the timing
         out_dir = b.out / "loc" / name
 
@@ -212,16 +213,13 @@ def stage_localize(b: Benchmark, res: Results, tm) -> None:
 
 
 def stage_consistency(b: Benchmark, res: Results, tm) -> None:
-    import numpy as np
-
-    from ulfloc_ns.landmarks.build import consistency_report
+    from ulfloc_ns.landmarks.build import consistency_report, consistency_summary
     from ulfloc_ns.landmarks.io import Landmarks
 
     if res.get("consistency") is not None:
         return
     values = consistency_report(tm, Landmarks.load(b.out / "landmarks" / "kc-gwff.pt"), b.device)
-    res.put({k: {"mean": float(np.nanmean(v)), "median": float(np.nanmedian(v)), "landmarks": int(np.isfinite(v).sum())}
-             for k, v in values.items()}, "consistency")
+    res.put(consistency_summary(values), "consistency")
 
 
 def stage_peer(b: Benchmark, res: Results) -> None:
@@ -317,8 +315,9 @@ def main(b: Benchmark) -> None:
                 fn(b, res, tm)
     if "peer" in b.stages:
         stage_peer(b, res)
-    (b.out / "bench.md").write_text(markdown(res, b))
-    print(markdown(res, b))
+    table = markdown(res, b)
+    (b.out / "bench.md").write_text(table)
+    print(table)
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ from nerfstudio.pipelines.base_pipeline import VanillaPipeline
 
 from .dataparsers.base import DatasetError
 from .model import UlflocModel
+from .render.geometry import SimilarityTransform
 
 
 @dataclass
@@ -35,6 +36,11 @@ class TrainedMap:
     @property
     def train_outputs(self) -> DataparserOutputs:
         return self.pipeline.datamanager.train_dataparser_outputs
+
+    @property
+    def frame(self) -> SimilarityTransform:
+        """The dataset -> model transform of this run's dataparser normalisation."""
+        return SimilarityTransform(self.train_outputs.dataparser_transform, self.train_outputs.dataparser_scale)
 
     def split_outputs(self, split: Literal["train", "test"]) -> DataparserOutputs:
         if split == "train":

@@ -7,11 +7,12 @@ from pathlib import Path
 from typing import Iterator, Literal, Optional, Sequence
 
 import cv2
+import numpy as np
 import torch
 from torch import Tensor
 
 from ..features import Extractor, FeatureName, load_extractor
-from ..render.geometry import SimilarityTransform, opengl_c2w_to_viewmat
+from ..render.geometry import opengl_c2w_to_viewmat
 from .fusion import consistency, fuse, smallest_axis
 from .io import Landmarks
 from .sampling import SamplingMethod, consensus_select, farthest_point_select, keypoint_votes, random_select
@@ -114,17 +115,22 @@ def build_landmarks(tm, cfg: LandmarkConfig, device: Optional[str] = None, progr
     with torch.no_grad():
         out = build_from_views(model.means.detach(), model.quats.detach(), torch.exp(model.scales.detach()),
                                RenderedViews(tm, device), extractor, cfg, progress)
-    frame = SimilarityTransform(tm.train_outputs.dataparser_transform, tm.train_outputs.dataparser_scale)
     info = {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()}
     info.update(checkpoint=str(tm.checkpoint), step=tm.step, descriptor_dim=extractor.dim)
     return Landmarks(
-        xyz=frame.points_to_dataset(out["xyz"].double()).float().cpu(),
+        xyz=tm.frame.points_to_dataset(out["xyz"].double()).float().cpu(),
         descriptors=out["descriptors"].cpu(),
         votes=out["votes"].cpu(),
         views=out["views"].cpu(),
         gaussian_ids=out["ids"].cpu(),
         info=info,
     )
+
+
+def consistency_summary(values: dict) -> dict:
+    """Mean, median and count of the finite D(g) values of `consistency_report`, per fusion."""
+    return {k: {"mean": float(np.nanmean(v)), "median": float(np.nanmedian(v)), "landmarks": int(np.isfinite(v).sum())}
+            for k, v in values.items()}
 
 
 def consistency_report(tm, landmarks: Landmarks, device: Optional[str] = None, superpoint_weights=None) -> dict:

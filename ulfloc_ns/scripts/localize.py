@@ -80,18 +80,15 @@ class Consistency:
     data: Optional[Path] = None
 
     def main(self) -> dict:
-        import numpy as np
-
         from ..evaluation.plots import consistency_histogram
-        from ..landmarks.build import consistency_report
+        from ..landmarks.build import consistency_report, consistency_summary
         from ..landmarks.io import Landmarks
         from ..loading import load_map
 
         lm = Landmarks.load(self.landmarks or _default_landmarks(self.load_config))
         values = consistency_report(load_map(self.load_config, self.device, self.data), lm, self.device,
                                     self.superpoint_weights)
-        summary = {k: {"mean": float(np.nanmean(v)), "median": float(np.nanmedian(v)),
-                       "landmarks": int(np.isfinite(v).sum())} for k, v in values.items()}
+        summary = consistency_summary(values)
         self.output_dir.mkdir(parents=True, exist_ok=True)
         (self.output_dir / "consistency.json").write_text(json.dumps(summary, indent=1))
         consistency_histogram(values, self.output_dir / "consistency.png")
@@ -133,16 +130,14 @@ class Localize:
         from ..loading import load_map
         from ..localization.distributed import Shard
         from ..localization.localize import Localizer, folder_queries, run_queries, split_queries
-        from ..render.geometry import SimilarityTransform
 
         shard = Shard.from_env()
         device = self.device or (f"cuda:{shard.local_rank}" if torch.cuda.is_available() else "cpu")
         lm = Landmarks.load(self.landmarks or _default_landmarks(self.load_config))
         tm = load_map(self.load_config, device, self.data)
         ext = load_extractor(lm.info.get("features", "xfeat"), self.settings.num_keypoints, self.superpoint_weights, device)
-        frame = SimilarityTransform(tm.train_outputs.dataparser_transform, tm.train_outputs.dataparser_scale)
         pictures = self.output_dir / "pictures" if self.pictures else None
-        loc = Localizer(lm, ext, self.settings, tm.model, frame, pictures)
+        loc = Localizer(lm, ext, self.settings, tm.model, tm.frame, pictures)
         if self.queries == "test":
             queries = list(split_queries(tm.split_outputs("test"), shard))
         else:
