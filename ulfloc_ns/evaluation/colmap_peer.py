@@ -17,9 +17,9 @@ from typing import Dict, List, Sequence
 
 import numpy as np
 import pycolmap
-from scipy.spatial.transform import Rotation
 
 from ..localization.localize import Query, _to_list
+from ..render.geometry import rotmat_to_qvec
 from .metrics import pose_error
 
 
@@ -87,10 +87,8 @@ def _write_known_poses(folder: Path, db_path: Path, named: Dict[str, Query], ids
             cam = db.read_camera(image.camera_id)
             cams.append(f"{cam.camera_id} PINHOLE {cam.width} {cam.height} " + " ".join(f"{p:.17g}" for p in cam.params))
             T = named[name].gt_w2c
-            x, y, z, w = Rotation.from_matrix(T[:3, :3]).as_quat()
-            t = T[:3, 3]
-            imgs.append(f"{image_id} {w:.17g} {x:.17g} {y:.17g} {z:.17g} {t[0]:.17g} {t[1]:.17g} {t[2]:.17g} "
-                        f"{cam.camera_id} {name}\n")
+            qt = " ".join(f"{v:.17g}" for v in (*rotmat_to_qvec(T[:3, :3]), *T[:3, 3]))
+            imgs.append(f"{image_id} {qt} {cam.camera_id} {name}\n")
     (folder / "cameras.txt").write_text("\n".join(cams) + "\n")
     (folder / "images.txt").write_text("".join(imgs))
     (folder / "points3D.txt").write_text("")
