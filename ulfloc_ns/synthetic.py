@@ -1,8 +1,8 @@
 """Procedural test scenes made of ground-truth Gaussians: a textured box room with a few boxes inside.
 
-Walls carry value noise, stripes, blobs and squares so that keypoint detectors fire. Every surface
-Gaussian is a flat disc whose smallest axis is the surface normal, so the fusion weights |n . d| of the
-landmark stage are known exactly. Cameras walk a circle inside the room looking outwards; every
+Walls carry value noise, stripes, blobs, squares and small dots so that keypoint detectors fire. Every
+surface Gaussian is a flat disc whose smallest axis is the surface normal, so the fusion weights |n . d|
+of the landmark stage are known exactly. Cameras walk a circle inside the room looking outwards; every
 `test_every`-th view is a query. The scene is written as a posed COLMAP folder (`posed-colmap-data`):
 
     <root>/images/frame_XXXX.png      rendered RGB
@@ -39,9 +39,16 @@ class SyntheticConfig:
     room: Tuple[float, float, float] = (4.0, 4.0, 2.5)
     spacing: float = 0.045
     """Distance between neighbouring surface Gaussians (scene units)."""
+    disc_scale: float = 0.5
+    """Disc scale (sigma) over spacing. Where two discs overlap, 3DGS blends them in the order of their
+    centres' depths, which changes with the view: small discs keep colour edges where they are."""
     num_boxes: int = 3
     orbit_radius: float = 0.7
     num_seed_points: int = 30000
+    dots_per_m2: float = 120.0
+    """Small high-contrast discs on every face: point features whose centres are Gaussian centres, as in a
+    trained map where small Gaussians gather at corners and blobs (the premise of Keypoint-Consensus)."""
+    dot_sigma: float = 0.015
 
 
 @dataclass
@@ -100,8 +107,10 @@ def _texture(rng: np.random.Generator, u: np.ndarray, v: np.ndarray, size: Tuple
     return np.clip(rgb, 0, 1)
 
 
-def _face(rng, origin, axis_u, axis_v, spacing) -> Tuple[np.ndarray, ...]:
-    """Flat Gaussians tiling the parallelogram origin + s*axis_u + t*axis_v, s, t in [0,1]."""
+def _face(rng, origin, axis_u, axis_v, spacing, disc_scale: float = 0.5, dots_per_m2: float = 0.0,
+          dot_sigma: float = 0.015, viewpoint: np.ndarray = np.zeros(3)) -> Tuple[np.ndarray, ...]:
+    """Flat Gaussians tiling the parallelogram origin + s*axis_u + t*axis_v, s, t in [0,1], plus random
+    dots lifted 2 mm towards `viewpoint` so that they lie on top of the tiling."""
     lu, lv = np.linalg.norm(axis_u), np.linalg.norm(axis_v)
     nu, nv = max(int(lu / spacing), 1), max(int(lv / spacing), 1)
     s, t = np.meshgrid((np.arange(nu) + 0.5) / nu, (np.arange(nv) + 0.5) / nv)
@@ -115,8 +124,20 @@ def _face(rng, origin, axis_u, axis_v, spacing) -> Tuple[np.ndarray, ...]:
     R = np.stack([eu, ev, n], axis=1)
     q = rotmat_to_qvec(R) if np.linalg.det(R) > 0 else rotmat_to_qvec(R * np.array([1, 1, -1]))
     quats = np.repeat(q[None], len(means), 0)
-    scales = np.repeat(np.array([[0.9 * lu / nu, 0.9 * lv / nv, 0.002]]), len(means), 0)
+    scales = np.repeat(np.array([[disc_scale * lu / nu, disc_scale * lv / nv, 0.002]]), len(means), 0)
     rgb = _texture(rng, s * lu, t * lv, (lu, lv))
+    num_dots = rng.poisson(dots_per_m2 * lu * lv)
+    if num_dots:
+        margin = 2 * dot_sigma / np.array([lu, lv])
+        st = rng.uniform(margin, 1 - margin, (num_dots, 2))
+        side = np.sign((viewpoint - origin) @ n) or 1.0
+        dots = origin + st[:, :1] * axis_u + st[:, 1:] * axis_v + 0.002 * side * n
+        # Dark or light against a mid-grey mean, so each dot stands out from the smooth tiling.
+        col = np.where(rng.random((num_dots, 1)) < 0.5, 0.05, 0.95) * rng.uniform(0.6, 1.0, (num_dots, 3))
+        means = np.concatenate([means, dots])
+        quats = np.concatenate([quats, np.repeat(q[None], num_dots, 0)])
+        scales = np.concatenate([scales, np.repeat(np.array([[dot_sigma, dot_sigma, 0.002]]), num_dots, 0)])
+        rgb = np.concatenate([rgb, col])
     return means, quats, scales, rgb
 
 
@@ -140,7 +161,8 @@ def make_gaussians(cfg: SyntheticConfig) -> Gaussians:
         size = rng.uniform([0.3, 0.3, 0.5], [0.5, 0.5, 1.1])
         lo = centre - np.array([size[0], size[1], 0]) / 2
         faces += _box_faces(lo, lo + size)
-    parts = [_face(rng, o, u, v, cfg.spacing) for o, u, v in faces]
+    eye = np.array([0.0, 0.0, 1.1])  # the middle of the camera orbit
+    parts = [_face(rng, o, u, v, cfg.spacing, cfg.disc_scale, cfg.dots_per_m2, cfg.dot_sigma, eye) for o, u, v in faces]
     cat = [torch.tensor(np.concatenate([p[i] for p in parts]), dtype=torch.float32) for i in range(4)]
     return Gaussians(cat[0], cat[1], cat[2], torch.full((len(cat[0]),), 0.98), cat[3])
 

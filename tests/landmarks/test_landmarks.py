@@ -1,14 +1,20 @@
 """Landmarks on the synthetic scene's ground-truth Gaussians (no training needed)."""
 
+import numpy as np
 import pytest
 import torch
 
+from ulfloc_ns.evaluation.metrics import pose_error
 from ulfloc_ns.features import load_extractor
+from ulfloc_ns.features.base import resize_long_edge
 from ulfloc_ns.landmarks.build import LandmarkConfig, build_from_views
 from ulfloc_ns.landmarks.fusion import fuse, smallest_axis, view_weights
 from ulfloc_ns.landmarks.io import LandmarkFileError, Landmarks
 from ulfloc_ns.landmarks.sampling import consensus_select, nearest_keypoint_distance
 from ulfloc_ns.landmarks.views import View, visible
+from ulfloc_ns.localization.localize import Localizer, LocalizeConfig
+
+ROOM = 4.0  # the synthetic room is 4 x 4 x 2.5 units
 
 
 def make_views(scene, ids):
@@ -43,7 +49,7 @@ def mean_keypoint_distance(points, views, xfeat):
     d = []
     for v in views:
         vis, uv, _ = visible(points, v)
-        kp = xfeat.detect(v.image).keypoints
+        kp = xfeat.detect_resized(v.image, LandmarkConfig.long_edge).keypoints
         d.append(nearest_keypoint_distance(uv[vis], kp, v.size, 8.0).clamp(max=8.0))
     return float(torch.cat(d).mean())
 
@@ -115,7 +121,7 @@ def test_fused_descriptors_match_held_out_views(synthetic_scene, built, xfeat):
     hits, total = 0, 0
     for v in make_views(synthetic_scene, synthetic_scene.test_ids):
         vis, uv, _ = visible(kc["xyz"], v)
-        dense = xfeat.dense(v.image[None])[0]  # [D,h,w]
+        dense = xfeat.dense(resize_long_edge(v.image[None], LandmarkConfig.long_edge))[0]  # [D,h,w]
         D, h, w = dense.shape
         sim = kc["descriptors"][vis] @ dense.reshape(D, -1)  # [L,h*w]
         best = sim.argmax(-1)
@@ -125,6 +131,22 @@ def test_fused_descriptors_match_held_out_views(synthetic_scene, built, xfeat):
     rate = hits / total
     print(f"held-out descriptor hit rate: {rate:.3f} over {total} landmark observations")
     assert total > 300 and rate > 0.6, rate
+
+
+def test_kc_landmarks_give_accurate_coarse_poses(synthetic_scene, built, xfeat):
+    """The coarse stage on exact geometry (landmarks from the true Gaussians): median pose errors over
+    the held-out views below 1 degree and 2 % of the room."""
+    kc, _ = built
+    lm = Landmarks(kc["xyz"], kc["descriptors"], kc["votes"], kc["views"], kc["ids"],
+                   {"features": "xfeat", "long_edge": LandmarkConfig.long_edge})
+    loc = Localizer(lm, xfeat, LocalizeConfig(mutual=True, min_inliers=10))
+    errors = []
+    for v, i in zip(make_views(synthetic_scene, synthetic_scene.test_ids), synthetic_scene.test_ids):
+        pose, _, _ = loc.coarse(v.image, v.K.double().numpy())
+        errors.append((np.inf, 180.0) if pose is None else pose_error(pose, synthetic_scene.viewmats[i].double().numpy()))
+    t, r = np.median(np.array(errors), axis=0)
+    print(f"coarse on true Gaussians: median {t:.4f} units, {r:.3f} deg; per view {errors}")
+    assert r < 1.0 and t < 0.02 * ROOM, errors
 
 
 def test_landmark_file_round_trip_and_errors(built, tmp_path):

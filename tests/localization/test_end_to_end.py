@@ -5,13 +5,21 @@ import shutil
 import subprocess
 import sys
 
+import cv2
 import numpy as np
 import pytest
+import torch
 
+from ulfloc_ns.evaluation.metrics import pose_error
 from ulfloc_ns.evaluation.poses import read_poses
+from ulfloc_ns.features import load_extractor
+from ulfloc_ns.landmarks.io import Landmarks
+from ulfloc_ns.loading import load_map
+from ulfloc_ns.localization.localize import Localizer, LocalizeConfig, split_queries
 from ulfloc_ns.scripts.localize import BuildLandmarks, Consistency, Evaluate, Localize, entrypoint
 
 SCENE_SIZE = 4.0  # the synthetic room is 4 x 4 x 2.5 units
+REFINE_LONG_EDGE = 320  # the 160x120 queries are refined at twice their size (640 costs minutes on the CPU)
 
 
 @pytest.fixture(scope="module")
@@ -21,7 +29,7 @@ def localized(trained, tmp_path_factory):
     lm = BuildLandmarks(config_path, output=out / "landmarks.pt", device="cpu").main()
     loc = Localize(config_path, out / "run", landmarks=lm, device="cpu", pictures=True)
     loc.settings.refine_iters = 2
-    # 160x120 queries give ~250 keypoints: fewer inliers than the 640-px defaults expect.
+    loc.settings.refine_long_edge = REFINE_LONG_EDGE
     loc.settings.mutual = True
     loc.settings.min_inliers = 10
     return config_path, lm, out / "run", loc.main(), loc
@@ -31,12 +39,32 @@ def test_coarse_then_refined_accuracy(localized):
     _, _, run, summary, _ = localized
     coarse, refined = summary["coarse"], summary["refined"]
     print(json.dumps(summary, indent=1))
-    assert summary["num_localized"] >= 6, summary["failures"]
-    assert coarse["median_rotation_deg"] < 8.0
-    assert coarse["median_translation_cm"] / 100 < 0.05 * SCENE_SIZE
-    assert refined["median_translation_cm"] < coarse["median_translation_cm"]
-    assert refined["median_rotation_deg"] < coarse["median_rotation_deg"]
+    assert summary["num_localized"] >= 7, summary["failures"]
+    for stage in (coarse, refined):
+        assert stage["median_rotation_deg"] < 1.0 and stage["median_translation_cm"] / 100 < 0.02 * SCENE_SIZE
     assert (run / "pictures" / "error_curve.png").is_file() and len(list((run / "pictures").glob("frame_*.png"))) >= 6
+
+
+def test_refinement_recovers_perturbed_poses(localized):
+    """From every query's true pose turned by 2 degrees and moved by 5 cm, two render-and-match rounds
+    on the trained map come back to well under both."""
+    config_path, lm, _, _, _ = localized
+    tm = load_map(config_path, "cpu")
+    cfg = LocalizeConfig(refine_iters=2, refine_long_edge=REFINE_LONG_EDGE, min_inliers=10)
+    loc = Localizer(Landmarks.load(lm), load_extractor("xfeat"), cfg, tm.model, tm.frame)
+    rng = np.random.default_rng(0)
+    errors = []
+    for q in split_queries(tm.split_outputs("test")):
+        axis, shift = rng.normal(size=3), rng.normal(size=3)
+        nudge = np.eye(4)
+        nudge[:3, :3] = cv2.Rodrigues(np.radians(2.0) * axis / np.linalg.norm(axis))[0]
+        nudge[:3, 3] = 0.05 * shift / np.linalg.norm(shift)
+        image = torch.from_numpy(q.image).permute(2, 0, 1).float() / 255
+        pose, _ = loc.refine(nudge @ q.gt_w2c, image, q.K)
+        errors.append(pose_error(pose, q.gt_w2c))
+    t, r = np.median(np.array(errors), axis=0)
+    print(f"refined from 5 cm / 2 deg off: median {100 * t:.2f} cm, {r:.2f} deg; {errors}")
+    assert t < 0.025 and r < 1.0, errors
 
 
 def test_outputs_round_trip_and_resume(localized):
@@ -102,7 +130,8 @@ def test_torchrun_shards_merge_to_single_process_outputs(localized, tmp_path):
     out = tmp_path / "sharded"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
            "-m", "ulfloc_ns.scripts.localize", "localize", "--load-config", str(config_path), "--landmarks", str(lm),
-           "--output-dir", str(out), "--device", "cpu", "--refine-iters", "2", "--mutual", "--min-inliers", "10"]
+           "--output-dir", str(out), "--device", "cpu", "--refine-iters", "2", "--refine-long-edge", str(REFINE_LONG_EDGE),
+           "--mutual", "--min-inliers", "10"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     single, merged = json.loads((run / "results.json").read_text()), json.loads((out / "results.json").read_text())
@@ -118,4 +147,4 @@ def test_torchrun_shards_merge_to_single_process_outputs(localized, tmp_path):
     for stage in ("coarse", "refined"):
         assert s2[stage]["recall"] == s1[stage]["recall"]
         for key in ("median_translation_cm", "median_rotation_deg"):
-            assert s2[stage][key] == pytest.approx(s1[stage][key], rel=1e-6)
+            assert s2[stage][key] == pytest.approx(s1[stage][key], rel=1e-4)  # from poses equal to 1e-5

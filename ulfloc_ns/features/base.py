@@ -7,6 +7,7 @@ are continuous pixel coordinates with pixel centres at +0.5; descriptors are L2-
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import torch
 import torch.nn.functional as F
@@ -28,6 +29,16 @@ class Extractor(torch.nn.Module):
     def detect(self, image: Tensor) -> Keypoints:
         raise NotImplementedError
 
+    def detect_resized(self, image: Tensor, long_edge: Optional[int]) -> Keypoints:
+        """`detect` on the image resized to `long_edge` (see `resize_long_edge`), keypoints in the input
+        image's pixels."""
+        H, W = image.shape[-2:]
+        resized = resize_long_edge(image[None], long_edge)[0]
+        kp = self.detect(resized)
+        h, w = resized.shape[-2:]
+        kp.keypoints = kp.keypoints * kp.keypoints.new_tensor([W / w, H / h])
+        return kp
+
     def dense(self, images: Tensor, raw: bool = False) -> Tensor:
         """[B,3,H,W] -> [B,D,H/8,W/8] descriptors covering the whole image, L2-normalised per pixel
         unless `raw` (the network's output, as a learned fine matcher wants it)."""
@@ -43,6 +54,18 @@ class Extractor(torch.nn.Module):
     @property
     def device(self) -> torch.device:
         return next(self.parameters()).device
+
+
+def resize_long_edge(images: Tensor, long_edge: Optional[int]) -> Tensor:
+    """[B,3,H,W] in [0,1] resized so that the long edge is `long_edge` pixels (bicubic, antialiased when
+    shrinking), as LightGlue's `resize`; unchanged when None. Detectors and descriptors with a 1/8 grid
+    give errors of a few pixels whatever the image size, so a small image loses accuracy unless enlarged."""
+    H, W = images.shape[-2:]
+    if long_edge is None or max(H, W) == long_edge:
+        return images
+    s = long_edge / max(H, W)
+    size = (max(1, round(H * s)), max(1, round(W * s)))
+    return F.interpolate(images, size, mode="bicubic", align_corners=False, antialias=s < 1).clamp(0, 1)
 
 
 def nms_topk(score: Tensor, radius: int, threshold: float, max_keypoints: int, border: int = 0):

@@ -12,8 +12,9 @@ import torch
 from torch import Tensor
 
 from ..features import Extractor, FeatureName, load_extractor
+from ..features.base import resize_long_edge
 from ..render.geometry import opengl_c2w_to_viewmat
-from .fusion import consistency, fuse, smallest_axis
+from .fusion import consistency, fuse, fuse_observations, observations, smallest_axis
 from .io import Landmarks
 from .sampling import SamplingMethod, consensus_select, farthest_point_select, keypoint_votes, random_select
 from .views import View
@@ -25,6 +26,10 @@ class LandmarkConfig:
     superpoint_weights: Optional[Path] = None
     num_keypoints: int = 2048
     """Keypoints detected per training view."""
+    long_edge: Optional[int] = 640
+    """Images go to the extractor resized to this long edge (None: as they are), for keypoints and for the
+    dense maps that descriptors are read from; queries are resized the same way (the value is stored in
+    the landmark file)."""
     num_landmarks: int = 20000
     """Random seeds (K.C.) or landmarks (random, fps)."""
     knn: int = 32
@@ -50,7 +55,7 @@ def build_from_views(means: Tensor, quats: Tensor, scales: Tensor, views: Sequen
 
     def with_keypoints() -> Iterator:
         for v in views:
-            kp = extractor.detect(v.image).keypoints.to(means.device)
+            kp = extractor.detect_resized(v.image, cfg.long_edge).keypoints.to(means.device)
             if v.mask is not None and len(kp):
                 ix, iy = kp[:, 0].long().clamp(0, v.size[0] - 1), kp[:, 1].long().clamp(0, v.size[1] - 1)
                 kp = kp[v.mask[iy, ix]]
@@ -70,7 +75,7 @@ def build_from_views(means: Tensor, quats: Tensor, scales: Tensor, views: Sequen
         for v in views:
             if progress:
                 progress()
-            yield v, extractor.dense(v.image[None])[0]
+            yield v, extractor.dense(resize_long_edge(v.image[None], cfg.long_edge))[0]
 
     pts = means[ids]
     desc, _, count = fuse(pts, smallest_axis(quats[ids], scales[ids]), with_dense(), cfg.fusion == "gwff", **vis_kw)
@@ -150,13 +155,15 @@ def consistency_report(tm, landmarks: Landmarks, device: Optional[str] = None, s
 
     def with_dense() -> Iterator:
         for v in views:
-            yield v, extractor.dense(v.image[None])[0]
+            yield v, extractor.dense(resize_long_edge(v.image[None], info.get("long_edge")))[0]
 
     out = {}
     with torch.no_grad():
         pts = model.means[ids]
         normals = smallest_axis(model.quats[ids], torch.exp(model.scales[ids]))
+        # One pass over the views (a render and a dense extraction each), kept for both fusions and scores.
+        obs = list(observations(pts, normals, with_dense(), **vis_kw))
         for name, weighted in (("gwff", True), ("mean", False)):
-            desc, _, _ = fuse(pts, normals, with_dense(), weighted, **vis_kw)
-            out[name] = consistency(desc, pts, with_dense(), **vis_kw).cpu().numpy()
+            desc, _, _ = fuse_observations(len(pts), obs, weighted)
+            out[name] = consistency(desc, obs).cpu().numpy()
     return out

@@ -49,7 +49,10 @@ class LocalizeConfig:
     min_inliers: int = 15
     refine_iters: int = 1
     refine_long_edge: int = 640
-    """Working resolution of the refinement (sides rounded to multiples of 32)."""
+    """Working resolution of the refinement (sides rounded to multiples of 32). Smaller queries are
+    enlarged and the map rendered at this size: the 1/8 matching grid errs by a few pixels whatever the
+    size (on the synthetic scene's true Gaussians, 160x120 queries refine to 0.6 deg at their own size
+    and to 0.13 deg at 640)."""
     refine_reproj: float = 8.0
     """RANSAC threshold of the refinement in pixels for a 640-px working long edge, scaled likewise."""
     dense: DenseMatchConfig = field(default_factory=DenseMatchConfig)
@@ -82,11 +85,12 @@ class Localizer:
         dev = extractor.device
         self.lm_xyz = landmarks.xyz.double().numpy()
         self.lm_desc = landmarks.descriptors.to(dev).float()
+        self.long_edge = landmarks.info.get("long_edge")  # queries are detected at the map's resolution
         if self.lm_desc.shape[1] != extractor.dim:
             raise ValueError(f"landmarks have {self.lm_desc.shape[1]}-D descriptors, {extractor.name} gives {extractor.dim}-D")
 
     def coarse(self, image: torch.Tensor, K: np.ndarray):
-        kp = self.extractor.detect(image)
+        kp = self.extractor.detect_resized(image, self.long_edge)
         H, W = image.shape[-2:]
         out = {"keypoints": len(kp.keypoints)}
         if len(kp.keypoints) < 4:
@@ -104,8 +108,8 @@ class Localizer:
         return res.w2c, out, None
 
     def working_size(self, W: int, H: int):
-        """Refinement resolution: long edge `refine_long_edge` (never upsampling), sides multiples of 32."""
-        s = min(1.0, self.cfg.refine_long_edge / max(W, H))
+        """Refinement resolution: long edge `refine_long_edge`, sides multiples of 32."""
+        s = self.cfg.refine_long_edge / max(W, H)
         return max(32, round(W * s / 32) * 32), max(32, round(H * s / 32) * 32)
 
     def render(self, pose: np.ndarray, K: np.ndarray, W: int, H: int):
@@ -142,6 +146,20 @@ class Localizer:
         stats["pose_w2c"] = _to_list(res.w2c)
         return (res.w2c if stats["accepted"] else None), stats
 
+    def refine(self, pose: np.ndarray, image: torch.Tensor, K: np.ndarray) -> Tuple[np.ndarray, List[dict]]:
+        """`refine_iters` rounds from `pose` (dataset w2c) for an image [3,H,W] in [0,1] with pinhole K:
+        the final pose and each round's stats."""
+        H, W = image.shape[-2:]
+        Ww, Hw = self.working_size(W, H)
+        resized = F.interpolate(image[None], (Hw, Ww), mode="bicubic", align_corners=False, antialias=True).clamp(0, 1)
+        fq = self.extractor.dense(resized, raw=True)[0]
+        rounds = []
+        for _ in range(self.cfg.refine_iters):
+            new, stats = self.refine_once(pose, fq, K, W, H)
+            rounds.append(stats)
+            pose = new if new is not None else pose
+        return pose, rounds
+
     def localize(self, query: Query) -> dict:
         t0 = time.perf_counter()
         out: dict = {"name": query.name, "success": False, "failure": query.error}
@@ -158,12 +176,7 @@ class Localizer:
         out["refine"] = []
         if self.cfg.refine_iters > 0 and self.model is not None:
             t1 = time.perf_counter()
-            Ww, Hw = self.working_size(W, H)
-            fq = self.extractor.dense(F.interpolate(image[None], (Hw, Ww), mode="area"), raw=True)[0]
-            for _ in range(self.cfg.refine_iters):
-                new, stats = self.refine_once(pose, fq, query.K, W, H)
-                out["refine"].append(stats)
-                pose = new if new is not None else pose
+            pose, out["refine"] = self.refine(pose, image, query.K)
             out["timing_s"]["refine"] = time.perf_counter() - t1
         out.update(success=True, pose_w2c=_to_list(pose))
         out["timing_s"]["total"] = time.perf_counter() - t0

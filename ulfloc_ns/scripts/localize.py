@@ -232,8 +232,10 @@ class Demo:
         CONSOLE.rule("3/4 landmarks")
         BuildLandmarks(config_path, device=device).main()
         CONSOLE.rule("4/4 localization")
-        # 160x120 queries have ~250 keypoints: mutual matches and a lower inlier floor than at 640 px.
-        settings = LocalizeConfig(mutual=True, min_inliers=10, refine_iters=2)
+        # The tests' settings. On the CPU the 160x120 queries are refined at 320 px: 640-px renders of the
+        # short-trained map are slow there, and were less accurate (0.65 against 0.33 deg from 2 deg off).
+        settings = LocalizeConfig(mutual=True, min_inliers=10, refine_iters=2,
+                                  refine_long_edge=640 if device.startswith("cuda") else 320)
         summary = Localize(config_path, self.output_dir / "localization", settings=settings, device=device).main()
         CONSOLE.print(f"demo finished in {time.perf_counter() - t0:.0f} s; run: {config_path.parent}")
         return summary
