@@ -301,14 +301,13 @@ def run_queries(localizer: Localizer, queries: Iterable[Query], output_dir: Path
         return None
     if shard.world_size > 1:  # the other ranks' results are in their files
         done = _read_done(output_dir)
-        results = [done[n] for n in names]
+    results = [done[n] for n in names]
+    if shard.world_size > 1:
         tmp = output_dir / f".tmp-{os.getpid()}-results.jsonl"
         tmp.write_text("".join(json.dumps(r) + "\n" for r in results))
         os.replace(tmp, output_dir / "results.jsonl")
         for part in output_dir.glob("results.rank*.jsonl"):
             part.unlink()
-    else:
-        results = [done[n] for n in names]
     write_poses(output_dir / "poses.txt", {r["name"]: np.array(r["pose_w2c"]) for r in results if r["success"]})
     _atomic_json(output_dir / "results.json", results)
     summary = summarize_results(results, thresholds, scene_units)
