@@ -1,6 +1,7 @@
 """The whole pipeline on the synthetic scene: trained map -> landmarks -> localization -> evaluation."""
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -132,14 +133,17 @@ def test_torchrun_shards_merge_to_single_process_outputs(localized, tmp_path):
            "-m", "ulfloc_ns.scripts.localize", "localize", "--load-config", str(config_path), "--landmarks", str(lm),
            "--output-dir", str(out), "--device", "cpu", "--refine-iters", "2", "--refine-long-edge", str(REFINE_LONG_EDGE),
            "--mutual", "--min-inliers", "10"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    # As many threads per process as the single run had (torchrun would set 1): the same float reductions,
+    # so that no near-tie (a top-k keypoint, a RANSAC sample) can go the other way.
+    env = {**os.environ, "OMP_NUM_THREADS": str(torch.get_num_threads())}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     single, merged = json.loads((run / "results.json").read_text()), json.loads((out / "results.json").read_text())
     assert [r["name"] for r in merged] == [r["name"] for r in single]
     assert [r["success"] for r in merged] == [r["success"] for r in single]
     a, b = read_poses(run / "poses.txt"), read_poses(out / "poses.txt")
     assert list(a) == list(b)
-    for name in a:  # float32 features under 1 thread per process instead of 2: equal to ~1e-7
+    for name in a:
         assert np.abs(a[name] - b[name]).max() < 1e-5, name
     assert sorted(p.name for p in out.glob("results*")) == ["results.json", "results.jsonl"]
     assert len((out / "results.jsonl").read_text().splitlines()) == len(single)
