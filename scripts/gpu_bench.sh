@@ -1,17 +1,24 @@
 #!/usr/bin/env bash
 # The GPU benchmark session of docs/benchmarks.md as one detached job, so that it outlives one device
-# call (each call then only waits and copies .bench/*/bench.json out):
-#   source scripts/device_env.sh .whl .whlx && mkdir -p .bench && setsid nohup bash scripts/gpu_bench.sh > .bench/job.log 2>&1 &
-# scripts/benchmark.py on fox (x2: .data/fox2), landmark building on 1M ground-truth Gaussians x 100 views
-# at 640x480 (scripts/benchmark_landmarks.py), then benchmark.py on two Strecha scenes (x2, every-4th split).
-# Every step resumes from what .bench already holds; .bench/DONE marks the end.
+# call (each call then only waits and copies the results out: scripts/gpu_poll.sh does both).
+# 1. `ns-localize demo` on the GPU (3,000 steps): the whole pipeline's CUDA paths in about a minute,
+#    before the long runs need them; 2. scripts/benchmark.py on fox (x2: .data/fox2), the method first,
+#    then the paper's ablations on the same map; 3. landmark building on 1M ground-truth Gaussians x 100
+#    views at 640x480 (scripts/benchmark_landmarks.py); 4. benchmark.py on two Strecha scenes (x2,
+#    every-4th split). Every step resumes from what .bench already holds; .bench/DONE marks the end.
 set -u
 stamp() { echo "$(date +%s) $*" >> .bench/steps.log; }
 stamp start "$(nvidia-smi --query-gpu=name --format=csv,noheader)"
+[ -f .bench/demo/localization/summary.json ] || python3 -m ulfloc_ns.scripts.localize demo \
+  --output-dir .bench/demo > .bench/demo.log 2>&1
+stamp demo
 STAGES=(--stages train landmarks localize consistency)
-python3 scripts/benchmark.py --out .bench/fox --steps "${FOX_STEPS:-30000}" --scene-units "${STAGES[@]}" \
-  posed-colmap-data --data .data/fox2 --cache-dir .bench/cache-fox
+FOX=(posed-colmap-data --data .data/fox2 --cache-dir .bench/cache-fox)
+python3 scripts/benchmark.py --out .bench/fox --steps "${FOX_STEPS:-30000}" --scene-units --no-ablations \
+  "${STAGES[@]}" "${FOX[@]}"
 stamp fox
+python3 scripts/benchmark.py --out .bench/fox --steps "${FOX_STEPS:-30000}" --scene-units "${STAGES[@]}" "${FOX[@]}"
+stamp fox_ablations
 [ -f .bench/lm_bench.json ] || python3 scripts/benchmark_landmarks.py --spacing 0.0087 --views 100 --width 640 \
   --out .bench/lm_bench.json
 stamp landmark_benchmark
