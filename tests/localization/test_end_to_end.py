@@ -43,6 +43,9 @@ def test_coarse_then_refined_accuracy(localized):
     assert summary["num_localized"] >= 7, summary["failures"]
     for stage in (coarse, refined):
         assert stage["median_rotation_deg"] < 1.0 and stage["median_translation_cm"] / 100 < 0.02 * SCENE_SIZE
+    # Render-and-match improves on the coarse pose (measured: 1.37 cm / 0.49 deg -> 0.59 cm / 0.18 deg).
+    assert refined["median_rotation_deg"] < coarse["median_rotation_deg"]
+    assert refined["median_translation_cm"] < coarse["median_translation_cm"]
     assert (run / "pictures" / "error_curve.png").is_file() and len(list((run / "pictures").glob("frame_*.png"))) >= 6
 
 

@@ -46,9 +46,9 @@ class Extractor(torch.nn.Module):
 
     def fine_offsets(self, raw_a: Tensor, raw_b: Tensor):
         """A learned sub-cell refinement, where the extractor has one: for matched 1/8 cells with raw
-        descriptors [M,D] in image a and b, the offsets [M,2] (pixels, from the cell's top-left pixel) of
-        the point in a that matches the top-left pixel of the cell in b, and their confidences [M].
-        None when the extractor has no such head."""
+        descriptors [M,D] in image a and b, the offsets [M,2] (pixels, from the centre of a's cell) of the
+        point in a that matches pixel (3, 3) of b's cell (centre 3.5 px from its corner: see
+        `refine.dense_matches`), and their confidences [M]. None when the extractor has no such head."""
         return None
 
     @property

@@ -46,7 +46,8 @@ class XFeat(Extractor):
 
     @torch.inference_mode()
     def fine_offsets(self, raw_a: Tensor, raw_b: Tensor):
-        """XFeat*'s fine matcher: 8x8 offset logits, soft-argmax at temperature 3 (XFeat's recipe)."""
+        """XFeat*'s fine matcher: 8x8 offset logits, soft-argmax at temperature 3 (XFeat's recipe); offsets
+        [M,2] (x, y) of the query point from the cell centre, in [-3.5, 3.5] px at the network's input."""
         logits = self.net.fine_matcher(torch.cat([raw_a, raw_b], dim=-1))
         prob = F.softmax(3 * logits, dim=-1)
         grid = torch.arange(8, device=logits.device, dtype=prob.dtype) - 3.5

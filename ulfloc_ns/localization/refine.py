@@ -97,8 +97,12 @@ def dense_matches(fq_raw: Tensor, fr_raw: Tensor, render_alpha: Tensor, cfg: Den
         offsets, conf = extractor.fine_offsets(fq_raw.reshape(D, -1).T[iq], fr_raw.reshape(D, -1).T[ir])
         ok = conf > cfg.fine_confidence
         px = scale / 8  # working pixels per 1/8-map pixel / 8
-        q_px = (cell(iq[ok]) * 8 + offsets[ok] + 0.5) * px
-        r_px = (cell(ir[ok]) * 8 + 0.5) * px
+        # The render point is the cell's pixel 3 (centre 3.5), the query point the soft-argmax bin's centre:
+        # matching an image with itself shifted by known sub-pixel amounts, this convention's mean error is
+        # under 0.13 px (0.52 in y on one fox view), where render points at the cell corner were off by
+        # about (-0.5, -0.6) px on every image (scripts/fine_offset_bias.py, 640-px long edge).
+        q_px = (cell(iq[ok]) * 8 + 4 + offsets[ok]) * px
+        r_px = (cell(ir[ok]) * 8 + 3.5) * px
         stats["fine_matches"] = len(q_px)
         return q_px, r_px, stats
     wx, wy = int(round(sx)), int(round(sy))
