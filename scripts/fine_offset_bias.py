@@ -12,13 +12,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import List
 
-import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
 import tyro
 
 from ulfloc_ns.features import load_extractor
+from ulfloc_ns.localization.localize import read_image_rgb
 from ulfloc_ns.localization.refine import DenseMatchConfig, dense_matches
 
 
@@ -44,10 +44,10 @@ def main(args: Args) -> None:
     rng = np.random.default_rng(0)
     rows = []
     for path in args.images:
-        img = cv2.imread(str(path))
+        img = read_image_rgb(path)
         if img is None:
             raise SystemExit(f"{path}: cannot read the image")
-        im = torch.from_numpy(cv2.cvtColor(img, cv2.COLOR_BGR2RGB)).permute(2, 0, 1).float()[None] / 255
+        im = torch.from_numpy(img).permute(2, 0, 1).float()[None] / 255
         s = args.long_edge / max(im.shape[-2:])
         H, W = (round(n * s / 32) * 32 for n in im.shape[-2:])
         im = F.interpolate(im, (H, W), mode="bicubic", antialias=True, align_corners=False).clamp(0, 1)

@@ -6,7 +6,6 @@ import torch
 
 from ulfloc_ns.evaluation.metrics import pose_error
 from ulfloc_ns.features import load_extractor
-from ulfloc_ns.features.base import resize_long_edge
 from ulfloc_ns.landmarks.build import LandmarkConfig, build_from_views
 from ulfloc_ns.landmarks.fusion import fuse, smallest_axis, view_weights
 from ulfloc_ns.landmarks.io import LandmarkFileError, Landmarks
@@ -121,7 +120,7 @@ def test_fused_descriptors_match_held_out_views(synthetic_scene, built, xfeat):
     hits, total = 0, 0
     for v in make_views(synthetic_scene, synthetic_scene.test_ids):
         vis, uv, _ = visible(kc["xyz"], v)
-        dense = xfeat.dense(resize_long_edge(v.image[None], LandmarkConfig.long_edge))[0]  # [D,h,w]
+        dense = xfeat.dense_resized(v.image, LandmarkConfig.long_edge)  # [D,h,w]
         D, h, w = dense.shape
         sim = kc["descriptors"][vis] @ dense.reshape(D, -1)  # [L,h*w]
         best = sim.argmax(-1)

@@ -39,6 +39,11 @@ class Extractor(torch.nn.Module):
         kp.keypoints = kp.keypoints * kp.keypoints.new_tensor([W / w, H / h])
         return kp
 
+    def dense_resized(self, image: Tensor, long_edge: Optional[int]) -> Tensor:
+        """`dense` of one image [3,H,W] resized to `long_edge`: [D,h,w] at 1/8 of the resized image (feature
+        reads scale with the map's own size, so they stay in the input image's pixels)."""
+        return self.dense(resize_long_edge(image[None], long_edge))[0]
+
     def dense(self, images: Tensor, raw: bool = False) -> Tensor:
         """[B,3,H,W] -> [B,D,H/8,W/8] descriptors covering the whole image, L2-normalised per pixel
         unless `raw` (the network's output, as a learned fine matcher wants it)."""

@@ -12,7 +12,6 @@ import torch
 from torch import Tensor
 
 from ..features import Extractor, FeatureName, load_extractor
-from ..features.base import resize_long_edge
 from ..render.geometry import opengl_c2w_to_viewmat
 from .fusion import consistency, fuse, fuse_observations, observations, smallest_axis
 from .io import Landmarks
@@ -75,7 +74,7 @@ def build_from_views(means: Tensor, quats: Tensor, scales: Tensor, views: Sequen
         for v in views:
             if progress:
                 progress()
-            yield v, extractor.dense(resize_long_edge(v.image[None], cfg.long_edge))[0]
+            yield v, extractor.dense_resized(v.image, cfg.long_edge)
 
     pts = means[ids]
     desc, _, count = fuse(pts, smallest_axis(quats[ids], scales[ids]), with_dense(), cfg.fusion == "gwff", **vis_kw)
@@ -155,7 +154,7 @@ def consistency_report(tm, landmarks: Landmarks, device: Optional[str] = None, s
 
     def with_dense() -> Iterator:
         for v in views:
-            yield v, extractor.dense(resize_long_edge(v.image[None], info.get("long_edge")))[0]
+            yield v, extractor.dense_resized(v.image, info.get("long_edge"))
 
     out = {}
     with torch.no_grad():
