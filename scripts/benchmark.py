@@ -13,11 +13,10 @@ in --out/runs; `--stages` picks what runs (the peer needs no GPU and no trained 
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Dict, List, Literal, Optional, Tuple, Union
 
@@ -25,6 +24,7 @@ import torch
 import tyro
 from typing_extensions import Annotated
 
+from ulfloc_ns.common.results import write_json
 from ulfloc_ns.dataparsers.cambridge import CambridgeDataParserConfig
 from ulfloc_ns.dataparsers.posed_colmap import PosedColmapDataParserConfig
 from ulfloc_ns.dataparsers.rgbd_scenes import SevenScenesDataParserConfig, TwelveScenesDataParserConfig
@@ -39,11 +39,13 @@ Parser = Union[  # tyro subcommands, named as in ns-train
 # name -> (sampling, fusion); the first is the method, the others are the paper's ablations.
 LANDMARK_VARIANTS = {"kc-gwff": ("kc", "gwff"), "random-gwff": ("random", "gwff"), "fps-gwff": ("fps", "gwff"),
                      "kc-mean": ("kc", "mean")}
-# name -> (landmark variant, refinement iterations, LGCV)
-LOCALIZE_VARIANTS = {"ulfloc": ("kc-gwff", 1, True), "iters-0": ("kc-gwff", 0, True),
-                     "iters-3": ("kc-gwff", 3, True), "no-lgcv": ("kc-gwff", 1, False),
-                     "random-gwff": ("random-gwff", 1, True), "fps-gwff": ("fps-gwff", 1, True),
-                     "kc-mean": ("kc-mean", 1, True)}
+# name -> (landmark variant, render-and-match rounds, LGCV, direct-alignment rounds); the first is the
+# method with ns-localize's defaults, "paper" the paper's pipeline (no direct alignment).
+LOCALIZE_VARIANTS = {"ulfloc": ("kc-gwff", 1, True, 3), "paper": ("kc-gwff", 1, True, 0),
+                     "align-only": ("kc-gwff", 0, True, 3), "coarse-only": ("kc-gwff", 0, True, 0),
+                     "paper-iters-3": ("kc-gwff", 3, True, 0), "no-lgcv": ("kc-gwff", 1, False, 3),
+                     "random-gwff": ("random-gwff", 1, True, 3), "fps-gwff": ("fps-gwff", 1, True, 3),
+                     "kc-mean": ("kc-mean", 1, True, 3)}
 
 
 @dataclass
@@ -52,13 +54,13 @@ class Benchmark:
     out: Path = Path("bench")
     steps: int = 30000
     stages: Tuple[Stage, ...] = ("train", "landmarks", "localize", "consistency", "peer")
-    ablations: bool = True
-    """Also the ablation variants (otherwise K.C. + GWFF + LGCV with one refinement iteration only)."""
+    variants: Tuple[str, ...] = tuple(LOCALIZE_VARIANTS)
+    """Localization variants to run (see LOCALIZE_VARIANTS; the first is ns-localize's defaults); their
+    landmark variants are built."""
     thresholds: Literal["indoor", "outdoor"] = "indoor"
     scene_units: bool = False
     """Translations in scene units (datasets without metric scale) instead of cm."""
     num_landmarks: int = 20000
-    refine_long_edge: int = 640
     cache_dir: Optional[Path] = None
     device: str = field(default_factory=lambda: "cuda" if torch.cuda.is_available() else "cpu")
 
@@ -133,9 +135,7 @@ class Results:
         for k in keys[:-1]:
             d = d.setdefault(k, {})
         d[keys[-1]] = value
-        tmp = self.path.with_name(f".tmp-{os.getpid()}-{self.path.name}")
-        tmp.write_text(json.dumps(self.data, indent=1))
-        os.replace(tmp, self.path)
+        write_json(self.path, self.data)
 
 
 def stage_train(b: Benchmark, res: Results) -> None:
@@ -165,7 +165,8 @@ def stage_train(b: Benchmark, res: Results) -> None:
 def stage_landmarks(b: Benchmark, res: Results, tm) -> None:
     from ulfloc_ns.landmarks.build import LandmarkConfig, build_landmarks
 
-    variants = LANDMARK_VARIANTS if b.ablations else {"kc-gwff": LANDMARK_VARIANTS["kc-gwff"]}
+    needed = ["kc-gwff"] + [LOCALIZE_VARIANTS[v][0] for v in b.variants]  # K.C. first: the others take its count
+    variants = {k: v for k, v in LANDMARK_VARIANTS.items() if k in needed}
     for name, (sampling, fusion) in variants.items():
         path = b.out / "landmarks" / f"{name}.pt"
         if res.get("landmarks", name) is not None and path.is_file():
@@ -185,30 +186,34 @@ def stage_landmarks(b: Benchmark, res: Results, tm) -> None:
 def stage_localize(b: Benchmark, res: Results, tm) -> None:
     from ulfloc_ns.features import load_extractor
     from ulfloc_ns.landmarks.io import Landmarks
-    from ulfloc_ns.localization.localize import LocalizeConfig, Localizer, run_queries, split_queries
+    from ulfloc_ns.localization.localizer import LocalizeConfig, Localizer
+    from ulfloc_ns.localization.queries import split_queries
+    from ulfloc_ns.localization.run import describe_run, run_queries
 
-    queries = list(split_queries(tm.split_outputs("test")))
+    queries = split_queries(tm.split_outputs("test"))
     extractors = {}  # one per feature type: every variant uses the same weights
-    variants = LOCALIZE_VARIANTS if b.ablations else {"ulfloc": LOCALIZE_VARIANTS["ulfloc"]}
-    for name, (lm_name, iters, use_lgcv) in variants.items():
+    variants = {k: LOCALIZE_VARIANTS[k] for k in b.variants}
+    for name, (lm_name, iters, use_lgcv, align_rounds) in variants.items():
         if res.get("localize", name) is not None:
             continue
         lm = Landmarks.load(b.out / "landmarks" / f"{lm_name}.pt")
-        cfg = LocalizeConfig(refine_iters=iters, refine_long_edge=b.refine_long_edge)
-        cfg.dense.use_lgcv = use_lgcv
+        cfg = LocalizeConfig()
+        cfg.refine.iters, cfg.refine.dense.use_lgcv, cfg.refine.align.rounds = iters, use_lgcv, align_rounds
         features = lm.info.get("features", "xfeat")
         if features not in extractors:
             extractors[features] = load_extractor(features, cfg.num_keypoints, device=b.device)
         loc = Localizer(lm, extractors[features], cfg, tm.model, tm.frame)
         loc.localize(queries[0])  # warm-up (kernels, cuDNN autotuning) outside the timing
         out_dir = b.out / "loc" / name
+        path = b.out / "landmarks" / f"{lm_name}.pt"
+        run_info = describe_run(asdict(cfg), Path(res.get("train", "config")), tm.checkpoint, tm.step, path, {"split": "test"})
 
         def run() -> dict:
-            return run_queries(loc, queries, out_dir, b.thresholds, b.scene_units)
+            return run_queries(loc, queries, out_dir, run_info, b.thresholds, b.scene_units)
 
         summary = timed(b.device, run)
         summary["queries_per_second"] = len(queries) / summary["seconds"]
-        summary.update(landmarks=lm_name, refine_iters=iters, lgcv=use_lgcv)
+        summary.update(landmarks=lm_name, refine_iters=iters, lgcv=use_lgcv, align_rounds=align_rounds)
         res.put(summary, "localize", name)
 
 
@@ -224,31 +229,31 @@ def stage_consistency(b: Benchmark, res: Results, tm) -> None:
 
 def stage_peer(b: Benchmark, res: Results) -> None:
     from ulfloc_ns.evaluation.colmap_peer import run_peer
-    from ulfloc_ns.localization.localize import split_queries, summarize_results
+    from ulfloc_ns.evaluation.metrics import summarize_results
+    from ulfloc_ns.localization.queries import split_queries
 
     if res.get("peer") is not None:
         return
     dp = b.dataparser.setup()
-    train = list(split_queries(dp.get_dataparser_outputs("train")))
-    queries = list(split_queries(dp.get_dataparser_outputs("test")))
+    train = split_queries(dp.get_dataparser_outputs("train"))
+    queries = split_queries(dp.get_dataparser_outputs("test"))
     out = run_peer(train, queries, b.out / "peer")
     summary = summarize_results(out["results"], b.thresholds, b.scene_units)
     summary.update(timing_s=out["timing_s"], points3D=out["points3D"], machine="cpu (pycolmap)",
                    queries_per_second=len(queries) / out["timing_s"]["localization"])
-    (b.out / "peer" / "results.json").write_text(json.dumps(out["results"], indent=1))
+    write_json(b.out / "peer" / "results.json", [r.to_json() for r in out["results"]])
     res.put(summary, "peer")
 
 
 def _fmt(v, spec: str = ".2f") -> str:
-    return "-" if v is None else format(v, spec)
+    return "-" if v is None or v == float("inf") else format(v, spec)
 
 
 def _accuracy_cells(s: Optional[dict]) -> List[str]:
     if not s:
         return ["-"] * 3
-    t = next(v for k, v in s.items() if k.startswith("median_translation"))
     rec = ", ".join(f"{100 * v:.0f}%" for v in s["recall"].values())
-    return [f"{t:.3g}", f"{s['median_rotation_deg']:.3g}", rec]
+    return [_fmt(s["median_translation"], ".3g"), _fmt(s["median_rotation"], ".3g"), rec]
 
 
 def markdown(res: Results, b: Benchmark) -> str:
@@ -270,20 +275,22 @@ def markdown(res: Results, b: Benchmark) -> str:
     recall_keys = None
     rows = []
     for name, s in d.get("localize", {}).items():
-        recall_keys = recall_keys or list((s.get("refined") or {}).get("recall", {}))
-        label = f"{name} ({s['landmarks']}, {s['refine_iters']} it, LGCV {'on' if s['lgcv'] else 'off'})"
+        recall_keys = recall_keys or list((s.get("final") or {}).get("recall", {}))
+        label = (f"{name} ({s['landmarks']}, {s['refine_iters']} R&M, LGCV {'on' if s['lgcv'] else 'off'}, "
+                 f"{s.get('align_rounds', 0)} align)")
+        stage_ms = ", ".join(f"{k} {1000 * v:.0f}" for k, v in s.get("seconds_per_stage", {}).items())
         rows.append([label, f"{s['num_localized']}/{s['num_queries']}", *_accuracy_cells(s.get("coarse")),
-                     *_accuracy_cells(s.get("refined")), f"{s['queries_per_second']:.2f}",
+                     *_accuracy_cells(s.get("final")), f"{s['queries_per_second']:.2f}", stage_ms or "-",
                      _fmt(s.get("peak_allocated_mib"), ".0f")])
     if "peer" in d:
         p = d["peer"]
         rows.append(["pycolmap peer (SIFT, known-pose triangulation)", f"{p['num_localized']}/{p['num_queries']}",
-                     "-", "-", "-", *_accuracy_cells(p.get("refined")), f"{p['queries_per_second']:.2f} (CPU)", "-"])
+                     "-", "-", "-", *_accuracy_cells(p.get("final")), f"{p['queries_per_second']:.2f} (CPU)", "-", "-"])
     if rows:
         rec = "/".join(recall_keys or ["recall"])
-        lines += [f"| run | localized | coarse t ({unit}) | coarse R (deg) | coarse recall | refined t ({unit}) | "
-                  f"refined R (deg) | refined recall ({rec}) | queries/s | peak alloc MiB |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+        lines += [f"| run | localized | coarse t ({unit}) | coarse R (deg) | coarse recall | final t ({unit}) | "
+                  f"final R (deg) | final recall ({rec}) | queries/s | ms per query by stage | peak alloc MiB |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
         lines += ["| " + " | ".join(r) + " |" for r in rows]
         lines.append("")
     if "consistency" in d:
@@ -294,11 +301,15 @@ def markdown(res: Results, b: Benchmark) -> str:
 
 
 def main(b: Benchmark) -> None:
+    unknown = set(b.variants) - set(LOCALIZE_VARIANTS)
+    if unknown:
+        raise SystemExit(f"unknown variants {sorted(unknown)} (known: {', '.join(LOCALIZE_VARIANTS)})")
     b.out.mkdir(parents=True, exist_ok=True)
     b.dataparser.cache_dir = b.cache_dir or b.dataparser.cache_dir
     res = Results(b.out / "bench.json")
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    res.put(commit or None, "commit")
+    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True).stdout
+    res.put(f"{commit}{'+changes' if dirty.strip() else ''}" if commit else None, "commit")
     res.put(torch.cuda.get_device_name() if b.device.startswith("cuda") else "cpu", "device")
     if "train" in b.stages and res.get("train") is None:
         stage_train(b, res)

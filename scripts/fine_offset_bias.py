@@ -18,8 +18,8 @@ import torch.nn.functional as F
 import tyro
 
 from ulfloc_ns.features import load_extractor
-from ulfloc_ns.localization.localize import read_image_rgb
-from ulfloc_ns.localization.refine import DenseMatchConfig, dense_matches
+from ulfloc_ns.common.queries import read_image
+from ulfloc_ns.localization.dense import DenseMatchConfig, dense_matches
 
 
 @dataclass
@@ -44,9 +44,7 @@ def main(args: Args) -> None:
     rng = np.random.default_rng(0)
     rows = []
     for path in args.images:
-        img = read_image_rgb(path)
-        if img is None:
-            raise SystemExit(f"{path}: cannot read the image")
+        img = read_image(path)
         im = torch.from_numpy(img).permute(2, 0, 1).float()[None] / 255
         s = args.long_edge / max(im.shape[-2:])
         H, W = (round(n * s / 32) * 32 for n in im.shape[-2:])

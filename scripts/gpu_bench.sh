@@ -2,27 +2,37 @@
 # The GPU benchmark session of docs/benchmarks.md as one detached job, so that it outlives one device
 # call (each call then only waits and copies the results out: scripts/gpu_poll.sh does both).
 # 1. `ns-localize demo` on the GPU (3,000 steps): the whole pipeline's CUDA paths in about a minute,
-#    before the long runs need them; 2. scripts/benchmark.py on fox (x2: .data/fox2), the method first,
-#    then the paper's ablations on the same map; 3. landmark building on 1M ground-truth Gaussians x 100
-#    views at 640x480 (scripts/benchmark_landmarks.py); 4. benchmark.py on two Strecha scenes (x2,
-#    every-4th split). Every step resumes from what .bench already holds; .bench/DONE marks the end.
+#    before the long runs need them; 2. scripts/benchmark.py on fox (x2: .data/fox2) and on the real
+#    7-Scenes redkitchen subset (.data/redkitchen, from scripts/slim_7scenes.py), the method (ns-localize
+#    defaults) and the paper's pipeline first; 3. the other variants on both maps; 4. landmark building on
+#    1M ground-truth Gaussians x 100 views at 640x480 (scripts/benchmark_landmarks.py); 5. two Strecha
+#    scenes (x2, every-4th split) when they were carried. The pycolmap peers run on the CPU machine
+#    (`--stages peer`, same data and splits). Every step resumes from what .bench already holds;
+#    .bench/DONE marks the end.
 set -u
 stamp() { echo "$(date +%s) $*" >> .bench/steps.log; }
 stamp start "$(nvidia-smi --query-gpu=name --format=csv,noheader)"
 [ -f .bench/demo/localization/summary.json ] || python3 -m ulfloc_ns.scripts.localize demo \
   --output-dir .bench/demo > .bench/demo.log 2>&1
 stamp demo
-STAGES=(--stages train landmarks localize consistency)
-FOX=(posed-colmap-data --data .data/fox2 --cache-dir .bench/cache-fox)
-python3 scripts/benchmark.py --out .bench/fox --steps "${FOX_STEPS:-30000}" --scene-units --no-ablations \
-  "${STAGES[@]}" "${FOX[@]}"
+STAGES=(--stages train landmarks localize)
+FOX=(--out .bench/fox --steps "${FOX_STEPS:-15000}" --scene-units posed-colmap-data --data .data/fox2
+     --cache-dir .bench/cache-fox)
+KITCHEN=(--out .bench/redkitchen --steps "${KITCHEN_STEPS:-15000}" sevenscenes-data --data .data/redkitchen
+         --seed-stride 1 --cache-dir .bench/cache-redkitchen)
+python3 scripts/benchmark.py --variants ulfloc paper "${STAGES[@]}" "${FOX[@]}"
 stamp fox
-python3 scripts/benchmark.py --out .bench/fox --steps "${FOX_STEPS:-30000}" --scene-units "${STAGES[@]}" "${FOX[@]}"
+python3 scripts/benchmark.py --variants ulfloc paper "${STAGES[@]}" "${KITCHEN[@]}"
+stamp redkitchen
+python3 scripts/benchmark.py --stages landmarks localize consistency "${FOX[@]}"
 stamp fox_ablations
+python3 scripts/benchmark.py --stages landmarks localize consistency "${KITCHEN[@]}"
+stamp redkitchen_ablations
 [ -f .bench/lm_bench.json ] || python3 scripts/benchmark_landmarks.py --spacing 0.0087 --views 100 --width 640 \
   --out .bench/lm_bench.json
 stamp landmark_benchmark
 for s in Herz-Jesus-P25 castle-P30; do
+  [ -d ".data/$s" ] || continue
   python3 scripts/benchmark.py --out ".bench/$s" --steps "${STRECHA_STEPS:-7000}" --thresholds outdoor "${STAGES[@]}" \
     posed-colmap-data --data ".data/$s" --test-list splits/test_every4.txt --cache-dir ".bench/cache-$s"
   stamp "$s"

@@ -2,15 +2,19 @@
 # One device call of the GPU benchmark session: set up the machine (scripts/device_env.sh), start
 # scripts/gpu_bench.sh detached unless it already runs, wait up to $1 seconds (default 540) for it, then
 # copy the results and logs into $OUT. Call it again, on the same warm machine, until .bench/DONE exists.
-#   run(command="bash scripts/gpu_poll.sh 540", carry=[".whl", ".whlx", ".data/fox2", ...])
+#   run(command="bash scripts/gpu_poll.sh 540", carry=[".whl", ".data/fox2", ".data/redkitchen"])
+# .whl: `bash ../shared/device/fetch-wheels.sh`, then tensorly and rawpy moved out and
+# ../shared/device/sitecustomize.py copied in (its stubs replace them), to stay under the 64 MiB carry;
+# .data/fox2: scripts/downscale_scene.py --factor 2; .data/redkitchen: scripts/slim_7scenes.py.
 set -u
 end=$((SECONDS + ${1:-540}))
-source scripts/device_env.sh .whl .whlx || exit 1
+source scripts/device_env.sh .whl || exit 1
 mkdir -p .bench
 pgrep -f gpu_bench.sh > /dev/null || [ -f .bench/DONE ] || setsid nohup bash scripts/gpu_bench.sh >> .bench/job.log 2>&1 &
 while [ $SECONDS -lt $end ] && [ ! -f .bench/DONE ]; do sleep 5; done
 nvidia-smi --query-gpu=name,memory.used --format=csv,noheader
+# One archive: the device returns at most 8 files.
 cd .bench && find . \( -name bench.json -o -name bench.md -o -name '*.log' -o -name 'lm_bench.json' -o -name summary.json \
-  -o -name results.json -o -name poses.txt -o -name DONE \) -not -path './cache*' \
-  -exec cp --parents {} "$OUT" \;
+  -o -name results.json -o -name poses.txt -o -name DONE \) -not -path './cache*' -print0 \
+  | tar -czf "$OUT/bench.tgz" --null -T -
 tail -n 5 steps.log job.log demo.log 2>/dev/null

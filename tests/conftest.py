@@ -53,3 +53,24 @@ def trained(synthetic_root, tmp_path_factory):
     before = split_psnr(trainer.pipeline, "test")
     trainer.train()
     return trainer, cfg.get_base_dir() / "config.yml", before
+
+
+REFINE_LONG_EDGE = 320  # the 160x120 queries are refined at twice their size (640 costs minutes on the CPU)
+
+
+@pytest.fixture(scope="session")
+def localized(trained, tmp_path_factory):
+    """Landmarks of the trained map and a localization run of its query split (with pictures):
+    (config.yml, landmark file, run folder, summary, the Localize command)."""
+    from ulfloc_ns.scripts.localize import BuildLandmarks, Localize
+
+    _, config_path, _ = trained
+    out = tmp_path_factory.mktemp("loc")
+    lm = BuildLandmarks(config_path, output=out / "landmarks.pt", device="cpu").main()
+    loc = Localize(config_path, out / "run", landmarks=lm, device="cpu", pictures=True)
+    loc.settings.refine.iters = 2
+    loc.settings.refine.long_edge = REFINE_LONG_EDGE
+    loc.settings.refine.min_inliers = 10
+    loc.settings.mutual = True
+    loc.settings.min_inliers = 10
+    return config_path, lm, out / "run", loc.main(), loc

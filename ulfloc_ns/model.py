@@ -31,7 +31,8 @@ from pytorch_msssim import SSIM
 from torch import Tensor
 
 from .render import Backend, rasterize
-from .render.geometry import opengl_c2w_to_viewmat
+from .common.errors import UserError
+from .common.geometry import opengl_c2w_to_viewmat
 
 
 @dataclass
@@ -105,7 +106,7 @@ class UlflocModel(SplatfactoModel):
         self.step = 0
         self.crop_box = None
         if self.config.use_bilateral_grid:
-            raise ValueError("ulfloc does not support use_bilateral_grid")
+            raise UserError("--pipeline.model.use-bilateral-grid: ulfloc does not support the bilateral grid")
         # Eval background of splatfacto when training on random backgrounds (viser's colour).
         bg = self.config.background_color
         self.background_color = torch.tensor([0.1490, 0.1647, 0.2157]) if bg == "random" else get_color(bg)

@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 import torch
 
-from .render.geometry import rotmat_to_qvec
+from .common.geometry import rotmat_to_qvec
 from .render.torch_rasterizer import rasterization
 
 
@@ -68,6 +68,12 @@ class Gaussians:
 
         R = _quat_to_rotmat(self.quats)
         return R.gather(2, self.scales.argmin(-1)[:, None, None].expand(-1, 3, 1)).squeeze(-1)
+
+    def render(self, viewmats: torch.Tensor, Ks: torch.Tensor, width: int, height: int, render_mode: str = "RGB+ED"):
+        """The Gaussians as a map, with `UlflocModel.render`'s signature: render [C,H,W,3 or 4], alpha
+        [C,H,W,1], meta (no background; viewmats [C,4,4] OpenCV w2c, Ks [C,3,3])."""
+        return rasterization(self.means, self.quats, self.scales, self.opacities, self.rgb, viewmats, Ks, width,
+                             height, render_mode=render_mode)
 
 
 @dataclass
@@ -192,10 +198,7 @@ def render_views(g: Gaussians, viewmats: torch.Tensor, K: torch.Tensor, width: i
     rgbs, depths = [], []
     with torch.no_grad():
         for vm in viewmats:
-            out, alpha, _ = rasterization(
-                g.means, g.quats, g.scales, g.opacities, g.rgb, vm[None], K[None], width, height,
-                render_mode="RGB+ED",
-            )
+            out, alpha, _ = g.render(vm[None], K[None], width, height)
             rgbs.append(out[0, ..., :3].clamp(0, 1))
             depths.append(torch.where(alpha[0, ..., 0] > 0.5, out[0, ..., 3], torch.zeros(())))
     return torch.stack(rgbs), torch.stack(depths)

@@ -20,7 +20,11 @@ def make_config(
     experiment_name: str = "ulfloc",
 ) -> TrainerConfig:
     """The `ulfloc` config for a headless run. On the CPU it trains at full resolution from the start
-    (the small images CPU runs use need no coarse-to-fine schedule) and without absgrad (CUDA-only)."""
+    (the small images CPU runs use need no coarse-to-fine schedule), without absgrad (CUDA-only), and,
+    since CPU runs are short, with the means' learning rate of the first `max_steps` of the 30k
+    schedule instead of one that decays 100x over the short run: on the demo's 400-step map the
+    Gaussians then move to where the views agree (the photometric optimum from the true pose went from
+    0.25 to 0.12 deg, refined poses from 0.33 to 0.24 deg)."""
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     cfg = ulfloc_trainer_config()
     cfg.experiment_name = experiment_name
@@ -34,11 +38,15 @@ def make_config(
     cfg.pipeline.datamanager.dataparser = dataparser
     cfg.pipeline.datamanager.data = dataparser.data
     model = cfg.pipeline.model
+    for opt in ("means", "camera_opt"):
+        cfg.optimizers[opt]["scheduler"].max_steps = max_steps
     if cfg.machine.device_type == "cpu":
         model.use_absgrad = False
         model.num_downscales = 0
-    for opt in ("means", "camera_opt"):
-        cfg.optimizers[opt]["scheduler"].max_steps = max_steps
+        means = cfg.optimizers["means"]
+        full = 30000  # splatfacto's schedule: exponential decay by lr_final / lr over 30k steps
+        means["scheduler"].lr_final = means["optimizer"].lr * (means["scheduler"].lr_final / means["optimizer"].lr) ** (
+            min(max_steps, full) / full)
     return cfg
 
 

@@ -5,7 +5,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ulfloc_ns.render.geometry import rotmat_to_qvec
+from ulfloc_ns.common.geometry import rotmat_to_qvec
 
 
 def _img(scene, i, size):

@@ -1,5 +1,6 @@
 """7-Scenes, 12-Scenes and Cambridge parsers on tiny fixtures in the official layouts."""
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -104,3 +105,30 @@ def test_ulfloc_trains_through_every_parser(kind, synthetic_scene, synthetic_roo
     cfg = make_config(cfgs[kind](), tmp_path / "runs", max_steps=3, device="cpu")
     config_path = train(cfg)
     assert list((config_path.parent / "nerfstudio_models").glob("step-*.ckpt"))
+
+
+def test_sevenscenes_frame_list_layout(seven, synthetic_scene, tmp_path):
+    """A scene without TrainSplit/TestSplit (as the redkitchen subset): splits/test.txt names the queries,
+    colour images may be .color.jpg, and rotations only orthonormal to 1e-3 are projected, not refused."""
+    import shutil
+
+    d = tmp_path / "redkitchen"
+    shutil.copytree(seven, d)
+    for f in ("TrainSplit.txt", "TestSplit.txt", "chess_train.txt", "chess_test.txt"):
+        (d / f).unlink()
+    for png in d.glob("seq-*/*.color.png"):
+        cv2.imwrite(str(png.with_name(png.name.replace(".png", ".jpg"))), cv2.imread(str(png)))
+        png.unlink()
+    pose = d / "seq-01" / "frame-000001.pose.txt"
+    M = np.loadtxt(pose)
+    M[:3, :3] *= 1.0004  # KinectFusion's rotations are this far from orthonormal
+    np.savetxt(pose, M)
+    (d / "splits").mkdir()
+    (d / "splits" / "test.txt").write_text("seq-01/frame-000001.color.jpg\nseq-02/frame-000002.color.jpg\n")
+    train, test = outputs(SevenScenesDataParserConfig(data=d))
+    assert test.metadata["names"] == ["seq-01/frame-000001.color.jpg", "seq-02/frame-000002.color.jpg"]
+    assert len(train.image_filenames) == 4 and str(train.image_filenames[0]).endswith(".color.jpg")
+    assert_round_trip(test, synthetic_scene, seven_ids)
+    (d / "splits" / "test.txt").write_text("seq-01/frame-000009.color.jpg\n")
+    with pytest.raises(DatasetError, match=r"test.txt:1: 'seq-01/frame-000009.color.jpg' has no pose file"):
+        outputs(SevenScenesDataParserConfig(data=d))

@@ -2,6 +2,7 @@
 
 import shutil
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -74,3 +75,27 @@ def test_scene_without_points_gets_triangulated_seeds(synthetic_root, synthetic_
     assert float(d.median()) < 0.1, float(d.median())
     assert len(parser.get_dataparser_outputs("train").metadata["points3D_xyz"]) == len(xyz)
     assert list((tmp_path / "cache").glob("seeds-*.npz"))
+
+
+def test_image_files_are_checked_before_training(synthetic_root, tmp_path):
+    """A missing, resized or corrupt image and a zero quaternion are errors naming the file, not tracebacks
+    (nor, for the quaternion, an identity pose)."""
+    bad = tmp_path / "bad"
+    shutil.copytree(synthetic_root, bad)
+    img = bad / "images" / "frame_0001.png"
+    img.unlink()
+    with pytest.raises(DatasetError, match="frame_0001.png: no such image"):
+        parse(bad, "train")
+    cv2.imwrite(str(img), np.zeros((60, 80, 3), np.uint8))
+    with pytest.raises(DatasetError, match="frame_0001.png: image is 80x60, the intrinsics say 160x120"):
+        parse(bad, "train")
+    img.write_bytes(b"\x89PNG garbage")
+    with pytest.raises(DatasetError, match="frame_0001.png: cannot read the image"):
+        parse(bad, "train")
+    shutil.copy(synthetic_root / "images" / "frame_0001.png", img)
+    images = bad / "sparse" / "0" / "images.txt"
+    lines = images.read_text().splitlines()
+    lines[2] = " ".join([lines[2].split()[0], "0", "0", "0", "0", *lines[2].split()[5:]])
+    images.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DatasetError, match=r"images.txt:3: image 'frame_0001.png' has a zero quaternion"):
+        parse(bad, "train")

@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 
-from ulfloc_ns.evaluation.metrics import THRESHOLDS, pose_error, summarize
-from ulfloc_ns.evaluation.poses import PoseFileError, read_poses, write_poses
-from ulfloc_ns.render.geometry import qvec_to_rotmat
+from ulfloc_ns.common.geometry import pose_error, qvec_to_rotmat
+from ulfloc_ns.common.poses import PoseFileError, read_poses, write_poses
+from ulfloc_ns.common.results import dumps
+from ulfloc_ns.evaluation.metrics import THRESHOLDS, summarize
 
 
 def test_pose_error_and_recall_count_failures_as_misses():
@@ -15,9 +16,11 @@ def test_pose_error_and_recall_count_failures_as_misses():
     T2[:3, 3] = -T2[:3, :3] @ np.array([0.03, 0, 0])  # centre moved by 3 cm
     t, r = pose_error(T2, T)
     assert t == pytest.approx(0.03) and r == pytest.approx(2.0)
-    s = summarize([(t, r), (0.001, 0.1), None, None], THRESHOLDS["indoor"])
-    assert s["num_failed"] == 2 and s["recall"] == {"5cm/5deg": 0.5, "2cm/2deg": 0.25, "1cm/1deg": 0.25}
-    assert s["median_rotation_deg"] == pytest.approx((2.0 + 180.0) / 2)
+    s = summarize([(t, r), (0.001, 0.1), None, None, None], THRESHOLDS["indoor"])
+    assert s["failed"] == 3 and s["recall"] == {"5cm/5deg": 0.4, "2cm/2deg": 0.2, "1cm/1deg": 0.2}
+    assert '"median_rotation": null' in dumps(s)  # 3 of 5 failed: the median is no number, and JSON stays strict
+    s = summarize([(t, r), (0.001, 0.1), None], THRESHOLDS["indoor"])
+    assert s["median_rotation"] == pytest.approx(2.0) and s["median_translation"] == pytest.approx(3.0)
 
 
 def test_pose_file_round_trip_and_errors(tmp_path):

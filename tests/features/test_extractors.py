@@ -3,6 +3,7 @@
 import pytest
 import torch
 
+from ulfloc_ns.common.errors import UserError
 from ulfloc_ns.features import load_extractor
 from ulfloc_ns.features.superpoint import SuperPointNet
 
@@ -25,7 +26,7 @@ def test_xfeat_keypoints_descriptors_dense(synthetic_scene):
 
 
 def test_superpoint_needs_weights_and_loads_them(tmp_path, synthetic_scene):
-    with pytest.raises(FileNotFoundError, match="--superpoint-weights"):
+    with pytest.raises(UserError, match="--superpoint-weights"):
         load_extractor("superpoint", superpoint_weights=tmp_path / "missing.pth")
     # A state dict with MagicLeap's layout (random values here) loads and runs through the interface.
     torch.save(SuperPointNet().state_dict(), tmp_path / "sp.pth")
@@ -33,11 +34,3 @@ def test_superpoint_needs_weights_and_loads_them(tmp_path, synthetic_scene):
     kp = sp.detect(image(synthetic_scene))
     assert kp.descriptors.shape[1] == 256 and len(kp.keypoints) <= 50
     assert sp.dense(image(synthetic_scene)[None]).shape == (1, 256, 15, 20)
-
-
-def test_sift_is_sparse_only(synthetic_scene):
-    s = load_extractor("sift")
-    kp = s.detect(image(synthetic_scene))
-    assert len(kp.keypoints) > 20 and kp.descriptors.shape[1] == 128
-    with pytest.raises(ValueError, match="SIFT has no dense descriptors"):
-        s.dense(image(synthetic_scene)[None])

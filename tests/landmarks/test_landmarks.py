@@ -4,14 +4,14 @@ import numpy as np
 import pytest
 import torch
 
-from ulfloc_ns.evaluation.metrics import pose_error
+from ulfloc_ns.common.geometry import pose_error
 from ulfloc_ns.features import load_extractor
 from ulfloc_ns.landmarks.build import LandmarkConfig, build_from_views
 from ulfloc_ns.landmarks.fusion import fuse, smallest_axis, view_weights
 from ulfloc_ns.landmarks.io import LandmarkFileError, Landmarks
 from ulfloc_ns.landmarks.sampling import consensus_select, nearest_keypoint_distance
 from ulfloc_ns.landmarks.views import View, visible
-from ulfloc_ns.localization.localize import Localizer, LocalizeConfig
+from ulfloc_ns.localization.localizer import Localizer, LocalizeConfig
 
 ROOM = 4.0  # the synthetic room is 4 x 4 x 2.5 units
 
@@ -138,10 +138,12 @@ def test_kc_landmarks_give_accurate_coarse_poses(synthetic_scene, built, xfeat):
     kc, _ = built
     lm = Landmarks(kc["xyz"], kc["descriptors"], kc["votes"], kc["views"], kc["ids"],
                    {"features": "xfeat", "long_edge": LandmarkConfig.long_edge})
-    loc = Localizer(lm, xfeat, LocalizeConfig(mutual=True, min_inliers=10))
+    coarse_only = LocalizeConfig(mutual=True, min_inliers=10)
+    coarse_only.refine.iters = coarse_only.refine.align.rounds = 0
+    loc = Localizer(lm, xfeat, coarse_only)
     errors = []
     for v, i in zip(make_views(synthetic_scene, synthetic_scene.test_ids), synthetic_scene.test_ids):
-        pose, _, _ = loc.coarse(v.image, v.K.double().numpy())
+        pose = loc.coarse(v.image, v.K.double().numpy()).pose
         errors.append((np.inf, 180.0) if pose is None else pose_error(pose, synthetic_scene.viewmats[i].double().numpy()))
     t, r = np.median(np.array(errors), axis=0)
     print(f"coarse on true Gaussians: median {t:.4f} units, {r:.3f} deg; per view {errors}")

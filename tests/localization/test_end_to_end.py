@@ -2,7 +2,6 @@
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 
@@ -11,42 +10,34 @@ import numpy as np
 import pytest
 import torch
 
-from ulfloc_ns.evaluation.metrics import pose_error
-from ulfloc_ns.evaluation.poses import read_poses
+from ulfloc_ns.common.geometry import pose_error
+from ulfloc_ns.common.poses import read_poses
 from ulfloc_ns.features import load_extractor
 from ulfloc_ns.landmarks.io import Landmarks
 from ulfloc_ns.loading import load_map
-from ulfloc_ns.localization.localize import Localizer, LocalizeConfig, split_queries
-from ulfloc_ns.scripts.localize import BuildLandmarks, Consistency, Evaluate, Localize, entrypoint
+from ulfloc_ns.localization.localizer import Localizer, LocalizeConfig
+from ulfloc_ns.localization.queries import split_queries
+from ulfloc_ns.localization.refine import RefineConfig
+from ulfloc_ns.scripts.localize import Consistency, Evaluate
+
+from ..conftest import REFINE_LONG_EDGE
 
 SCENE_SIZE = 4.0  # the synthetic room is 4 x 4 x 2.5 units
-REFINE_LONG_EDGE = 320  # the 160x120 queries are refined at twice their size (640 costs minutes on the CPU)
-
-
-@pytest.fixture(scope="module")
-def localized(trained, tmp_path_factory):
-    _, config_path, _ = trained
-    out = tmp_path_factory.mktemp("loc")
-    lm = BuildLandmarks(config_path, output=out / "landmarks.pt", device="cpu").main()
-    loc = Localize(config_path, out / "run", landmarks=lm, device="cpu", pictures=True)
-    loc.settings.refine_iters = 2
-    loc.settings.refine_long_edge = REFINE_LONG_EDGE
-    loc.settings.mutual = True
-    loc.settings.min_inliers = 10
-    return config_path, lm, out / "run", loc.main(), loc
 
 
 def test_coarse_then_refined_accuracy(localized):
     _, _, run, summary, _ = localized
-    coarse, refined = summary["coarse"], summary["refined"]
+    coarse, final = summary["coarse"], summary["final"]
     print(json.dumps(summary, indent=1))
     assert summary["num_localized"] >= 7, summary["failures"]
-    for stage in (coarse, refined):
-        assert stage["median_rotation_deg"] < 1.0 and stage["median_translation_cm"] / 100 < 0.02 * SCENE_SIZE
-    # Render-and-match improves on the coarse pose (measured: 1.37 cm / 0.49 deg -> 0.59 cm / 0.18 deg).
-    assert refined["median_rotation_deg"] < coarse["median_rotation_deg"]
-    assert refined["median_translation_cm"] < coarse["median_translation_cm"]
-    assert (run / "pictures" / "error_curve.png").is_file() and len(list((run / "pictures").glob("frame_*.png"))) >= 6
+    for stage in (coarse, final):
+        assert stage["median_rotation"] < 1.0 and stage["median_translation"] / 100 < 0.02 * SCENE_SIZE
+    # Refinement improves on the coarse pose.
+    assert final["median_rotation"] < coarse["median_rotation"]
+    assert final["median_translation"] < coarse["median_translation"]
+    pictures = sorted((run / "pictures").glob("frame_*.png"))
+    assert (run / "pictures" / "error_curve.png").is_file() and len(pictures) >= 6
+    assert all(p.name.count(".") == 1 for p in pictures)  # frame_0000.png, not frame_0000.png.png
 
 
 def test_refinement_recovers_perturbed_poses(localized):
@@ -54,7 +45,7 @@ def test_refinement_recovers_perturbed_poses(localized):
     on the trained map come back to well under both."""
     config_path, lm, _, _, _ = localized
     tm = load_map(config_path, "cpu")
-    cfg = LocalizeConfig(refine_iters=2, refine_long_edge=REFINE_LONG_EDGE, min_inliers=10)
+    cfg = LocalizeConfig(min_inliers=10, refine=RefineConfig(iters=2, long_edge=REFINE_LONG_EDGE, min_inliers=10))
     loc = Localizer(Landmarks.load(lm), load_extractor("xfeat"), cfg, tm.model, tm.frame)
     rng = np.random.default_rng(0)
     errors = []
@@ -63,8 +54,9 @@ def test_refinement_recovers_perturbed_poses(localized):
         nudge = np.eye(4)
         nudge[:3, :3] = cv2.Rodrigues(np.radians(2.0) * axis / np.linalg.norm(axis))[0]
         nudge[:3, 3] = 0.05 * shift / np.linalg.norm(shift)
-        image = torch.from_numpy(q.image).permute(2, 0, 1).float() / 255
-        pose, _ = loc.refine(nudge @ q.gt_w2c, image, q.K)
+        img, K = q.load()
+        pose, _, failure = loc.refiner.refine(nudge @ q.gt_w2c, torch.from_numpy(img).permute(2, 0, 1).float() / 255, K)
+        assert failure is None
         errors.append(pose_error(pose, q.gt_w2c))
     t, r = np.median(np.array(errors), axis=0)
     print(f"refined from 5 cm / 2 deg off: median {100 * t:.2f} cm, {r:.2f} deg; {errors}")
@@ -79,43 +71,17 @@ def test_outputs_round_trip_and_resume(localized):
     assert set(poses) == {r["name"] for r in ok}
     for r in ok:
         assert np.abs(poses[r["name"]] - np.array(r["pose_w2c"])).max() < 1e-9
-    assert all(r["failure"] for r in results if not r["success"])  # failures say why, with no pose
+        assert {"coarse", "render_and_match", "align"} <= set(r["stages"]) and r["stages"]["align"]["stopped"]
+    assert all(r["failure"] and r["failure_kind"] for r in results if not r["success"])  # failures say why, no pose
+    run_json = json.loads((run / "run.json").read_text())
+    assert run_json["settings"]["refine"]["iters"] == 2 and len(run_json["landmarks"]["sha256"]) == 64
     lines = (run / "results.jsonl").read_text().splitlines()
     again = loc.main()  # resumes: nothing is recomputed
     assert (run / "results.jsonl").read_text().splitlines() == lines
-    assert again["refined"] == summary["refined"]
-    ev = Evaluate(run / "poses.txt", load_config=config_path, output=run / "eval.json").main()
-    assert ev["refined"]["median_translation_cm"] == pytest.approx(summary["refined"]["median_translation_cm"])
-
-
-def test_bad_queries_fail_alone(localized, synthetic_root, tmp_path):
-    config_path, lm, _, _, _ = localized
-    q = tmp_path / "queries"
-    q.mkdir()
-    shutil.copy(synthetic_root / "images" / "frame_0005.png", q / "good.png")
-    shutil.copy(synthetic_root / "images" / "frame_0010.png", q / "small.png")
-    (q / "corrupt.png").write_bytes(b"not an image")
-    K = (synthetic_root / "sparse" / "0" / "cameras.txt").read_text().split()[2:]
-    (tmp_path / "intrinsics.txt").write_text(
-        f"good.png PINHOLE {' '.join(K)}\ncorrupt.png PINHOLE {' '.join(K)}\nsmall.png PINHOLE 320 240 {' '.join(K[2:])}\n"
-        "broken.png PINHOLE x\n")
-    summary = Localize(config_path, tmp_path / "out", landmarks=lm, queries=str(q), intrinsics=tmp_path / "intrinsics.txt",
-                       device="cpu").main()
-    fails = summary["failures"]
-    assert summary["num_localized"] == 1 and set(fails) == {"corrupt.png", "small.png", "broken.png"}
-    assert "corrupt.png: cannot read the image" in fails["corrupt.png"]
-    assert "intrinsics say 320x240" in fails["small.png"] and "intrinsics.txt:4" in fails["broken.png"]
-
-
-def test_cli_reports_missing_landmarks_in_one_line(localized, tmp_path, monkeypatch, capsys):
-    config_path = localized[0]
-    monkeypatch.setattr(sys, "argv", ["ns-localize", "localize", "--load-config", str(config_path),
-                                      "--output-dir", str(tmp_path / "o"), "--landmarks", str(tmp_path / "none.pt")])
-    with pytest.raises(SystemExit) as e:
-        entrypoint()
-    assert e.value.code == 1
-    err = capsys.readouterr().err
-    assert "none.pt: no such landmark file" in err and len(err.strip().splitlines()) == 1
+    assert again["final"] == summary["final"]
+    ev = Evaluate(run / "poses.txt", load_config=config_path).main()
+    assert (run / "evaluation.json").is_file() and json.loads((run / "summary.json").read_text())["final"] == summary["final"]
+    assert ev["final"]["median_translation"] == pytest.approx(summary["final"]["median_translation"])
 
 
 def test_feature_consistency_diagnostic(localized, tmp_path):
@@ -134,8 +100,8 @@ def test_torchrun_shards_merge_to_single_process_outputs(localized, tmp_path):
     out = tmp_path / "sharded"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
            "-m", "ulfloc_ns.scripts.localize", "localize", "--load-config", str(config_path), "--landmarks", str(lm),
-           "--output-dir", str(out), "--device", "cpu", "--refine-iters", "2", "--refine-long-edge", str(REFINE_LONG_EDGE),
-           "--mutual", "--min-inliers", "10"]
+           "--output-dir", str(out), "--device", "cpu", "--refine.iters", "2", "--refine.long-edge", str(REFINE_LONG_EDGE),
+           "--refine.min-inliers", "10", "--mutual", "--min-inliers", "10"]
     # As many threads per process as the single run had (torchrun would set 1): the same float reductions,
     # so that no near-tie (a top-k keypoint, a RANSAC sample) can go the other way.
     env = {**os.environ, "OMP_NUM_THREADS": str(torch.get_num_threads())}
@@ -151,7 +117,7 @@ def test_torchrun_shards_merge_to_single_process_outputs(localized, tmp_path):
     assert sorted(p.name for p in out.glob("results*")) == ["results.json", "results.jsonl"]
     assert len((out / "results.jsonl").read_text().splitlines()) == len(single)
     s1, s2 = json.loads((run / "summary.json").read_text()), json.loads((out / "summary.json").read_text())
-    for stage in ("coarse", "refined"):
+    for stage in ("coarse", "final"):
         assert s2[stage]["recall"] == s1[stage]["recall"]
-        for key in ("median_translation_cm", "median_rotation_deg"):
+        for key in ("median_translation", "median_rotation"):
             assert s2[stage][key] == pytest.approx(s1[stage][key], rel=1e-4)  # from poses equal to 1e-5

@@ -7,7 +7,7 @@ import torch
 
 from ulfloc_ns.localization.lgcv import lgcv
 from ulfloc_ns.localization.pnp import count_inliers, solve_pnp
-from ulfloc_ns.render.geometry import qvec_to_rotmat
+from ulfloc_ns.common.geometry import qvec_to_rotmat
 
 
 def test_lgcv_rejects_random_matches_and_keeps_true_ones():

@@ -26,9 +26,13 @@ from nerfstudio.cameras.cameras import Cameras, CameraType
 from nerfstudio.data.dataparsers.base_dataparser import DataParser, DataParserConfig, DataparserOutputs
 from nerfstudio.data.scene_box import SceneBox
 from nerfstudio.utils.rich_utils import CONSOLE
+from PIL import Image
+
+from ..common.cameras import has_distortion, undistort, undistorted_intrinsics
+from ..common.errors import UserError
 
 
-class DatasetError(ValueError):
+class DatasetError(UserError):
     """Bad input data; the message names the file (and line) and the problem."""
 
 
@@ -55,8 +59,8 @@ class SceneFrames:
     points_rgb: Optional[np.ndarray] = None  # [M,3] uint8
 
 
-def check_rotation(R: np.ndarray, where: str) -> None:
-    if not (np.allclose(R @ R.T, np.eye(3), atol=1e-4) and np.linalg.det(R) > 0):
+def check_rotation(R: np.ndarray, where: str, atol: float = 1e-4) -> None:
+    if not (np.allclose(R @ R.T, np.eye(3), atol=atol) and np.linalg.det(R) > 0):
         raise DatasetError(f"{where}: the pose's rotation is not a rotation matrix")
 
 
@@ -68,38 +72,17 @@ def atomic_write_image(path: Path, image: np.ndarray) -> None:
     os.replace(tmp, path)
 
 
-# OpenCV puts pixel centres at integer coordinates; the core convention puts them at +0.5.
-_SHIFT = np.array([[1.0, 0, 0.5], [0, 1, 0.5], [0, 0, 1]])
-
-
-def _has_distortion(dist: Optional[np.ndarray]) -> bool:
-    return dist is not None and bool(np.any(dist != 0))
-
-
-def undistorted_intrinsics(K: np.ndarray, dist: Optional[np.ndarray], width: int, height: int, downscale: int = 1):
-    """Pinhole K (and size) of an image after `undistort` (all pixels valid: alpha 0) and downscaling."""
-    if _has_distortion(dist):
-        K_cv = np.linalg.inv(_SHIFT) @ K
-        K_new, _ = cv2.getOptimalNewCameraMatrix(K_cv, dist, (width, height), 0.0, (width, height))
-        K = _SHIFT @ K_new
-    w, h = width // downscale, height // downscale
-    return np.diag([w / width, h / height, 1.0]) @ K, w, h
-
-
-def undistort(image: np.ndarray, K: np.ndarray, dist: Optional[np.ndarray], downscale: int = 1, nearest: bool = False):
-    """Undistorts and downscales an image (a mask with `nearest`); returns it with its pinhole K (see
-    `undistorted_intrinsics`)."""
-    height, width = image.shape[:2]
-    K_out, w, h = undistorted_intrinsics(K, dist, width, height, downscale)
-    if _has_distortion(dist):
-        K_full = np.diag([width / w, height / h, 1.0]) @ K_out
-        unshift = np.linalg.inv(_SHIFT)
-        mapx, mapy = cv2.initUndistortRectifyMap(unshift @ K, dist, None, unshift @ K_full, (width, height), cv2.CV_32FC1)
-        image = cv2.remap(image, mapx, mapy, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_CONSTANT)
-    if downscale > 1:
-        image = cv2.resize(image, (w, h), interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
-    return image, K_out
+def check_image(path: Path, width: int, height: int) -> None:
+    """The image file exists, is an image (its header decodes) and has the camera's size."""
+    try:
+        with Image.open(path) as im:
+            size = im.size
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: no such image") from None
+    except (OSError, ValueError, Image.DecompressionBombError) as e:
+        raise DatasetError(f"{path}: cannot read the image ({e})") from None
+    if size != (width, height):
+        raise DatasetError(f"{path}: image is {size[0]}x{size[1]}, the intrinsics say {width}x{height}")
 
 
 @dataclass
@@ -152,7 +135,8 @@ class UlflocDataParser(DataParser):
         """The image (and mask) files the model sees, cached when undistorted or downscaled, and K, W, H."""
         d = self.config.downscale_factor
         K, w, h = undistorted_intrinsics(frame.K, frame.dist, frame.width, frame.height, d)
-        if not _has_distortion(frame.dist) and d == 1:
+        if not has_distortion(frame.dist) and d == 1:
+            check_image(frame.image, frame.width, frame.height)
             return frame.image, frame.mask, K, w, h
         sig = hashlib.sha1(np.concatenate([frame.K.ravel(), [] if frame.dist is None else frame.dist, [d]]).tobytes())
         folder = self.cache_root / f"d{d}-{sig.hexdigest()[:8]}"
@@ -160,13 +144,10 @@ class UlflocDataParser(DataParser):
         for src, dst, nearest in ((frame.image, out[0], False), (frame.mask, out[1], True)):
             if src is None or dst.exists():
                 continue
+            check_image(src, frame.width, frame.height)
             img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
             if img is None:
                 raise DatasetError(f"{src}: cannot read the image")
-            if img.shape[:2] != (frame.height, frame.width):
-                raise DatasetError(
-                    f"{src}: image is {img.shape[1]}x{img.shape[0]}, the intrinsics say {frame.width}x{frame.height}"
-                )
             atomic_write_image(dst, undistort(img, frame.K, frame.dist, d, nearest)[0])
         return out[0], out[1], K, w, h
 

@@ -18,7 +18,7 @@ from typing import Dict, List, Optional, Tuple, Type
 import numpy as np
 from nerfstudio.utils.rich_utils import CONSOLE
 
-from ..render.geometry import qvec_to_rotmat
+from ..common.geometry import qvec_to_rotmat
 from .base import DatasetError, Frame, SceneFrames, UlflocDataParser, UlflocDataParserConfig
 
 
@@ -65,9 +65,10 @@ def read_split(path: Path, cams: Dict[str, Tuple[float, float]], root: Path, mas
         p = line.split()
         try:
             C, q = np.array([float(v) for v in p[1:4]]), np.array([float(v) for v in p[4:8]])
-            assert len(p) == 8 and np.linalg.norm(q) > 1e-8
-        except (ValueError, AssertionError):
-            raise DatasetError(f"{path}:{i}: expected 'seqN/frameXXXXX.png X Y Z W P Q R'") from None
+        except ValueError:
+            C, q = np.zeros(0), np.zeros(0)
+        if len(p) != 8 or not np.all(np.isfinite(np.concatenate([C, q]))) or np.linalg.norm(q) < 1e-8:
+            raise DatasetError(f"{path}:{i}: expected 'seqN/frameXXXXX.png X Y Z W P Q R' (a non-zero quaternion)")
         stem = str(Path(p[0]).with_suffix(""))
         if stem not in cams:
             raise DatasetError(f"{path}:{i}: {p[0]} is not in reconstruction.nvm")

@@ -14,26 +14,23 @@ from typing import Dict, List, Optional, Type
 import numpy as np
 import pycolmap
 
+from ..common.cameras import opencv_distortion
 from .base import DatasetError, Frame, SceneFrames, UlflocDataParser, UlflocDataParserConfig, check_rotation
 
 MODEL_DIRS = ("sparse_gt/0", "sparse/0", "sfm_gt", "sparse")
 TEST_LISTS = ("list_test.txt", "splits/test_every8.txt")
 
 
-def opencv_distortion(model: str, params: np.ndarray, where: str) -> Optional[np.ndarray]:
-    """COLMAP camera model parameters -> OpenCV distortion coefficients (None for pinhole models)."""
-    if model in ("SIMPLE_PINHOLE", "PINHOLE"):
-        return None
-    if model == "SIMPLE_RADIAL":
-        return np.array([params[3], 0, 0, 0], dtype=np.float64)
-    if model == "RADIAL":
-        return np.array([params[3], params[4], 0, 0], dtype=np.float64)
-    if model == "OPENCV":
-        return np.asarray(params[4:8], dtype=np.float64)
-    if model == "FULL_OPENCV":
-        k1, k2, p1, p2, k3, k4, k5, k6 = params[4:12]
-        return np.array([k1, k2, p1, p2, k3, k4, k5, k6], dtype=np.float64)
-    raise DatasetError(f"{where}: camera model {model} is not supported (use a pinhole or OpenCV-type model)")
+def check_quaternions(images_txt: Path) -> None:
+    """pycolmap silently turns a zero quaternion into the identity; a text model is checked line by line
+    (image lines alternate with their 2D-point lines)."""
+    if not images_txt.is_file():
+        return
+    lines = [(i, ln) for i, ln in enumerate(images_txt.read_text().splitlines(), 1) if not ln.startswith("#")]
+    for i, line in lines[::2]:
+        parts = line.split()
+        if len(parts) >= 10 and np.linalg.norm(np.array(parts[1:5], dtype=np.float64)) < 1e-8:
+            raise DatasetError(f"{images_txt}:{i}: image {parts[9]!r} has a zero quaternion")
 
 
 def read_name_list(path: Path) -> List[str]:
@@ -100,6 +97,7 @@ class PosedColmapDataParser(UlflocDataParser):
     def read_frames(self) -> SceneFrames:
         model = self._find(self.config.colmap_path, MODEL_DIRS, "COLMAP model")
         test_list = self._find(self.config.test_list, TEST_LISTS, "query list")
+        check_quaternions(model / "images.txt")
         try:
             rec = pycolmap.Reconstruction(model)
         except Exception as e:  # pycolmap raises plain RuntimeErrors with the C++ message

@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 import pycolmap
 
-from ..evaluation.poses import read_pose_lines
+from ..common.poses import read_pose_lines
 from .base import DatasetError, Frame, SceneFrames, UlflocDataParser, UlflocDataParserConfig, check_rotation
 from .posed_colmap import frames_from_reconstruction, read_name_list, split_by_list
 
@@ -38,7 +38,11 @@ def read_pose_matrix(path: Path) -> np.ndarray:
         raise DatasetError(f"{path}: cannot read a 4x4 pose ({e})") from e
     if M.shape != (4, 4) or not np.all(np.isfinite(M)):
         raise DatasetError(f"{path}: expected a finite 4x4 camera-to-world matrix")
-    check_rotation(M[:3, :3], str(path))
+    # KinectFusion's rotations are orthonormal only to ~4e-4: keep the camera centre, take the nearest
+    # rotation (the reprojection changes by < 0.01 px).
+    check_rotation(M[:3, :3], str(path), atol=2e-3)
+    U, _, Vt = np.linalg.svd(M[:3, :3])
+    M[:3, :3] = U @ Vt
     return np.linalg.inv(M)
 
 
@@ -56,10 +60,11 @@ def depth_seed_points(frames: List[Frame], depth_path, depth_K: np.ndarray, stri
     """Back-projects subsampled depth maps (uint16 mm, 0 and 65535 invalid) of every `stride`-th frame.
 
     The depth camera is not registered to the colour camera; using the colour pose for it is the usual
-    approximation, fine for seeding Gaussians that training then moves.
+    approximation, fine for seeding Gaussians that training then moves. Frames without a depth file are
+    skipped before striding (a copy may carry only some depth maps).
     """
     pts, cols = [], []
-    for f in frames[::stride]:
+    for f in [f for f in frames if Path(depth_path(f)).is_file()][::stride]:
         d = cv2.imread(str(depth_path(f)), cv2.IMREAD_UNCHANGED)
         img = cv2.imread(str(f.image))
         if d is None or img is None:
@@ -165,15 +170,22 @@ class RGBDScenesDataParser(UlflocDataParser):
 
 @dataclass
 class SevenScenesDataParserConfig(RGBDScenesDataParserConfig):
-    """Microsoft 7-Scenes: --data is one scene folder (e.g. 7scenes/chess)."""
+    """Microsoft 7-Scenes: --data is one scene folder (e.g. 7scenes/chess) with its seq-XX folders."""
 
     _target: Type = field(default_factory=lambda: SevenScenesDataParser)
+    test_list: Optional[Path] = None
+    """Query list of `seq-XX/frame-XXXXXX.color.*` names, relative to data, for the original poses when
+    the scene has no TrainSplit.txt / TestSplit.txt (default: splits/test.txt or list_test.txt); every
+    other frame of the scene's sequences is a mapping frame."""
 
 
 class SevenScenesDataParser(RGBDScenesDataParser):
+    config: SevenScenesDataParserConfig
     width, height = 640, 480
 
     def original_split(self):
+        if not (self.config.data / "TrainSplit.txt").is_file() and not (self.config.data / "TestSplit.txt").is_file():
+            return self._split_by_list()
         out = []
         for split in ("TrainSplit.txt", "TestSplit.txt"):
             path = self.config.data / split
@@ -199,8 +211,30 @@ class SevenScenesDataParser(RGBDScenesDataParser):
     def depth_K(self):
         return np.array([[585.0, 0, 320.0], [0, 585.0, 240.0], [0, 0, 1]])
 
+    def _split_by_list(self) -> Tuple[List[Path], List[Path]]:
+        """Sequence folders without split files: the frames named in a query list are the test split."""
+        lists = [self.config.test_list] if self.config.test_list else [Path("splits/test.txt"), Path("list_test.txt")]
+        path = next((self.config.data / p for p in lists if (self.config.data / p).is_file()), None)
+        if path is None:
+            raise DatasetError(f"{self.config.data}: no TrainSplit.txt / TestSplit.txt and no query list "
+                               f"(looked for {', '.join(map(str, lists))}; or pass --test-list)")
+        files = sorted(self.config.data.glob("seq-*/frame-*.pose.txt"))
+        if not files:
+            raise DatasetError(f"{self.config.data}: no seq-XX/frame-XXXXXX.pose.txt files")
+        by_name = {re.sub(r"\.pose\.txt$", "", str(f.relative_to(self.config.data))): f for f in files}
+        test = []
+        for i, name in enumerate(read_name_list(path)):
+            key = re.sub(r"\.color\.(png|jpg)$", "", name)
+            if key not in by_name:
+                raise DatasetError(f"{path}:{i + 1}: {name!r} has no pose file in {self.config.data}")
+            test.append(by_name.pop(key))
+        return sorted(by_name.values()), test
+
     def image_of(self, pose_file: Path) -> Path:
-        return pose_file.with_name(pose_file.name.replace(".pose.txt", ".color.png"))
+        """The frame's colour image: the release's .color.png, or .color.jpg where a copy re-encoded it."""
+        png = pose_file.with_name(pose_file.name.replace(".pose.txt", ".color.png"))
+        jpg = png.with_name(png.name.replace(".color.png", ".color.jpg"))
+        return jpg if not png.is_file() and jpg.is_file() else png
 
 
 def read_info(path: Path) -> Dict[str, str]:

@@ -18,9 +18,10 @@ from typing import Dict, List, Sequence
 import numpy as np
 import pycolmap
 
-from ..localization.localize import Query, _to_list
-from ..render.geometry import rotmat_to_qvec
-from .metrics import pose_error
+from ..common.errors import UserError
+from ..common.geometry import rotmat_to_qvec
+from ..common.queries import Query
+from ..common.results import QueryResult
 
 
 @dataclass
@@ -34,10 +35,13 @@ class PeerConfig:
 
 
 def _link_images(queries: Sequence[Query], folder: Path, prefix: str) -> Dict[str, Query]:
-    """Links the (undistorted) query files into one folder under unique names; returns name -> query."""
+    """Links the query files (pinhole images: a dataset split) into one folder under unique names;
+    returns name -> query."""
     folder.mkdir(parents=True, exist_ok=True)
     named = {}
     for i, q in enumerate(queries):
+        if q.dist is not None:
+            raise UserError(f"{q.path}: the peer takes undistorted images (a dataset split)")
         name = f"{prefix}{i:05d}{q.path.suffix}"
         if not (folder / name).exists():
             os.symlink(q.path.resolve(), folder / name)
@@ -53,7 +57,7 @@ def _set_cameras(db: pycolmap.Database, named: Dict[str, Query]) -> Dict[str, in
             continue
         q = named[image.name]
         cam = db.read_camera(image.camera_id)
-        H, W = q.image.shape[:2]
+        W, H = q.size
         K = q.K
         db.update_camera(pycolmap.Camera(camera_id=cam.camera_id, model="PINHOLE", width=W, height=H,
                                          params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]]))
@@ -95,7 +99,7 @@ def _write_known_poses(folder: Path, db_path: Path, named: Dict[str, Query], ids
 
 
 def localize_query(db: pycolmap.Database, rec: pycolmap.Reconstruction, query_id: int, q: Query,
-                   cfg: PeerConfig) -> dict:
+                   cfg: PeerConfig) -> QueryResult:
     """2D-3D correspondences through the verified matches to every registered image, then absolute pose."""
     kps = db.read_keypoints(query_id)[:, :2]
     p3d: Dict[int, np.ndarray] = {}
@@ -107,22 +111,22 @@ def localize_query(db: pycolmap.Database, rec: pycolmap.Reconstruction, query_id
             pt = image.points2D[int(ti)]
             if pt.has_point3D() and int(qi) not in p3d:
                 p3d[int(qi)] = rec.points3D[pt.point3D_id].xyz
-    out: dict = {"name": q.name, "success": False, "gt_w2c": _to_list(q.gt_w2c), "matches": len(p3d)}
+    out = QueryResult(q.name, gt_w2c=q.gt_w2c, stages={"peer": {"matches": len(p3d)}})
     if len(p3d) < 4:
-        out["failure"] = f"{len(p3d)} 2D-3D matches"
+        out.failure, out.failure_kind = f"{len(p3d)} 2D-3D matches", "coarse"
         return out
     qi = np.array(sorted(p3d))
     options = pycolmap.AbsolutePoseEstimationOptions()
     options.ransac.max_error = cfg.reproj
     res = pycolmap.estimate_and_refine_absolute_pose(kps[qi].astype(np.float64), np.stack([p3d[i] for i in qi]),
                                                      db.read_camera(db.read_image(query_id).camera_id), options)
-    out["inliers"] = 0 if res is None else int(res["num_inliers"])
-    if res is None or out["inliers"] < cfg.min_inliers:
-        out["failure"] = f"absolute pose: {out['inliers']} inliers < {cfg.min_inliers}"
+    inliers = out.stages["peer"]["inliers"] = 0 if res is None else int(res["num_inliers"])
+    if res is None or inliers < cfg.min_inliers:
+        out.failure, out.failure_kind = f"absolute pose: {inliers} inliers < {cfg.min_inliers}", "coarse"
         return out
     T = np.eye(4)
     T[:3] = res["cam_from_world"].matrix()
-    out.update(success=True, failure=None, pose_w2c=_to_list(T), error=pose_error(T, q.gt_w2c))
+    out.success, out.pose_w2c = True, T
     return out
 
 
@@ -130,8 +134,7 @@ def run_peer(train: Sequence[Query], queries: Sequence[Query], work_dir: Path, c
     """Builds the peer map from `train` (known poses) and localizes `queries`.
 
     Returns:
-        {"results": per-query dicts like ulfloc's (pose_w2c, error, failure), "timing_s": {...},
-         "points3D": number of triangulated points}.
+        {"results": a QueryResult per query, "timing_s": {...}, "points3D": number of triangulated points}.
     """
     work_dir.mkdir(parents=True, exist_ok=True)
     db_path, image_dir = work_dir / "database.db", work_dir / "images"
@@ -147,14 +150,10 @@ def run_peer(train: Sequence[Query], queries: Sequence[Query], work_dir: Path, c
     timing["mapping"] = time.perf_counter() - t0
     t1 = time.perf_counter()
     named_q = _link_images(queries, image_dir, "query")
-    usable = {n: q for n, q in named_q.items() if q.error is None}
-    q_ids = _import(db_path, image_dir, usable, cfg)
-    results: List[dict] = []
+    q_ids = _import(db_path, image_dir, named_q, cfg)
+    results: List[QueryResult] = []
     with pycolmap.Database.open(db_path) as db:
         for name, q in named_q.items():
-            if q.error is not None:
-                results.append({"name": q.name, "success": False, "failure": q.error, "gt_w2c": _to_list(q.gt_w2c)})
-            else:
-                results.append(localize_query(db, rec, q_ids[name], q, cfg))
+            results.append(localize_query(db, rec, q_ids[name], q, cfg))
     timing["localization"] = time.perf_counter() - t1
     return {"results": results, "timing_s": timing, "points3D": rec.num_points3D()}

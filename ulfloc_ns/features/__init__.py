@@ -1,13 +1,15 @@
-"""Feature extractors behind one interface (`Extractor`): XFeat (default), SuperPoint, SIFT."""
+"""Feature extractors behind one interface (`Extractor`): XFeat (default) and SuperPoint. Both give
+keypoints and dense descriptor maps, which landmark fusion and refinement need."""
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Literal, Optional
 
+from ..common.errors import UserError
 from .base import Extractor, Keypoints
 
-FeatureName = Literal["xfeat", "superpoint", "sift"]
+FeatureName = Literal["xfeat", "superpoint"]
 
 
 def load_extractor(name: FeatureName, max_keypoints: int = 2048, superpoint_weights: Optional[Path] = None,
@@ -20,12 +22,8 @@ def load_extractor(name: FeatureName, max_keypoints: int = 2048, superpoint_weig
         from .superpoint import SuperPoint
 
         ext = SuperPoint(superpoint_weights, max_keypoints)
-    elif name == "sift":
-        from .sift import Sift
-
-        ext = Sift(max_keypoints)
     else:
-        raise ValueError(f"unknown feature extractor {name!r} (expected xfeat, superpoint or sift)")
+        raise UserError(f"unknown feature extractor {name!r} (expected xfeat or superpoint)")
     return ext.to(device)
 
 

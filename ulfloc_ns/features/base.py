@@ -13,6 +13,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ..common.geometry import sample_map
+
 
 @dataclass
 class Keypoints:
@@ -93,6 +95,4 @@ def nms_topk(score: Tensor, radius: int, threshold: float, max_keypoints: int, b
 
 def sample_descriptors(dense: Tensor, keypoints: Tensor, image_size) -> Tensor:
     """[D,h,w] map, [N,2] continuous keypoints of a (W,H) image -> [N,D] L2-normalised descriptors."""
-    from ..render.geometry import sample_map
-
     return F.normalize(sample_map(dense, keypoints, image_size), dim=-1)

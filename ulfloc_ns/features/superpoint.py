@@ -13,6 +13,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
+from ..common.errors import UserError
 from .base import Extractor, Keypoints, nms_topk, sample_descriptors
 
 
@@ -48,11 +49,12 @@ class SuperPoint(Extractor):
                  nms_radius: int = 4, border: int = 4):
         super().__init__()
         if weights is None or not Path(weights).is_file():
-            raise FileNotFoundError(
-                f"SuperPoint weights not found ({weights}); pass --superpoint-weights path/to/superpoint_v1.pth"
-            )
+            raise UserError(f"SuperPoint weights not found ({weights}); pass --superpoint-weights path/to/superpoint_v1.pth")
         self.net = SuperPointNet()
-        self.net.load_state_dict(torch.load(weights, map_location="cpu"))
+        try:
+            self.net.load_state_dict(torch.load(weights, map_location="cpu"))
+        except Exception as e:  # torch raises many types for a file that is not this state dict
+            raise UserError(f"{weights}: not SuperPoint weights ({type(e).__name__})") from None
         self.eval()
         self.max_keypoints, self.threshold = max_keypoints, detection_threshold
         self.nms_radius, self.border = nms_radius, border

@@ -12,7 +12,7 @@ import torch
 from torch import Tensor
 
 from ..features import Extractor, FeatureName, load_extractor
-from ..render.geometry import opengl_c2w_to_viewmat
+from ..common.geometry import opengl_c2w_to_viewmat
 from .fusion import consistency, fuse, fuse_observations, observations, smallest_axis
 from .io import Landmarks
 from .sampling import SamplingMethod, consensus_select, farthest_point_select, keypoint_votes, random_select

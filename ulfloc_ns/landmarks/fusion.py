@@ -15,7 +15,8 @@ import torch.nn.functional as F
 from gsplat.cuda._torch_impl import _quat_to_rotmat
 from torch import Tensor
 
-from ..render.geometry import sample_map
+from ..common.errors import UserError
+from ..common.geometry import sample_map
 from .views import View, visible
 
 
@@ -59,7 +60,8 @@ def fuse_observations(num: int, obs: Iterable[Observation], weighted: bool = Tru
         acc.index_add_(0, ids, w[:, None] * f)
         wsum.index_add_(0, ids, w)
         count[ids] += 1
-    assert acc is not None, "no views"
+    if acc is None:
+        raise UserError("landmark fusion: the map has no training views")
     return F.normalize(acc / wsum.clamp_min(1e-8)[:, None], dim=-1), wsum, count
 
 

@@ -10,10 +10,12 @@ from typing import Any, Dict
 import torch
 from torch import Tensor
 
+from ..common.errors import UserError
+
 FORMAT_VERSION = 1
 
 
-class LandmarkFileError(ValueError):
+class LandmarkFileError(UserError):
     """A missing or malformed landmark file; the message names the file."""
 
 
@@ -57,3 +59,16 @@ class Landmarks:
         if lm.xyz.shape != (len(lm), 3) or len(lm.descriptors) != len(lm):
             raise LandmarkFileError(f"{path}: inconsistent array sizes")
         return lm
+
+    def check_map(self, means: Tensor, path: Path, tolerance: float = 1e-4) -> None:
+        """Refuses a landmark file that was not built from this map in this frame: its landmarks must sit
+        on the map's Gaussians `means` [N,3] (dataset frame) that their `gaussian_ids` name."""
+        ids = self.gaussian_ids.long()
+        if len(ids) and int(ids.max()) >= len(means):
+            raise LandmarkFileError(f"{path}: built from another map ({int(ids.max()) + 1}+ Gaussians, this map has "
+                                    f"{len(means)}); rebuild it with ns-localize build-landmarks")
+        off = float((means[ids].double() - self.xyz.double()).norm(dim=-1).max()) if len(ids) else 0.0
+        scale = float(means.double().std()) or 1.0
+        if off > tolerance * scale:
+            raise LandmarkFileError(f"{path}: built from another map or frame (landmarks lie up to {off:.3g} units from "
+                                    "this map's Gaussians); rebuild it with ns-localize build-landmarks")

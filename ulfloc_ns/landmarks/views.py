@@ -7,7 +7,7 @@ from typing import Optional, Tuple
 
 from torch import Tensor
 
-from ..render.geometry import project_points
+from ..common.geometry import project_points
 
 
 @dataclass

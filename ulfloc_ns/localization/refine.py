@@ -1,139 +1,156 @@
-"""Render-and-match refinement: render at the current pose, match dense features coarse to fine, lift
-the render's pixels with its depth, PnP again.
+"""Refinement of a coarse pose against the trained map: render-and-match rounds, then direct alignment.
 
-Coarse matching is on the 1/8 grid (dual-softmax at temperature T, mutual nearest neighbours, render
-cells that the model covers only); LGCV removes inconsistent coarse matches. The fine stage then
-places each match inside its 8x8 cells, in one of two ways:
-- `window` (the paper's): the pair of 8x8 windows is matched again at full working resolution on
-  bilinearly upsampled features, dual-softmax and mutual nearest neighbours within the pair;
-- `learned`: the extractor's own fine head (XFeat*'s fine matcher) predicts the sub-cell offset.
-Upsampled features carry no information below the cell size, so `window` pulls matches towards the
-render's own grid; `auto` uses `learned` where the extractor has one.
+Render-and-match (the paper's dense stage): render RGB + depth at the current pose, match dense
+features of render and query (`dense.py`), lift the render's pixels with its depth, PnP again. A
+round's pose replaces the current one only when, on that round's correspondences, it has at least as
+many inliers as the current pose. Its matches live on a 1/8 grid with learned sub-cell offsets, which
+leaves errors of a few tenths of a pixel.
+
+Direct alignment (`align.py`) then starts from whichever of the coarse and render-and-match poses a
+render fits best on held-out pixels, and aligns the render to the query photometrically.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Literal, Tuple
+import time
+from dataclasses import dataclass, field
+from typing import List, Optional, Tuple
 
+import numpy as np
 import torch
 import torch.nn.functional as F
-from torch import Tensor
 
 from ..features import Extractor
-from .lgcv import lgcv
+from ..common.geometry import SimilarityTransform, nearest_rotation, pose_error, scale_intrinsics
+from .align import AlignConfig, align
+from .dense import DenseMatchConfig, dense_matches, lift
+from .pnp import count_inliers, solve_pnp
 
 
 @dataclass
-class DenseMatchConfig:
-    temperature: float = 0.1
-    coarse_threshold: float = 0.0
-    """Minimum dual-softmax confidence of a coarse match."""
-    fine_threshold: float = 0.0
-    use_lgcv: bool = True
-    lgcv_k: int = 8
-    lgcv_tau_a: float = 0.9659
-    lgcv_tau_s: float = 0.1
-    lgcv_min_support: int = 4
-    lgcv_radius: float = 50.0
-    """Neighbour radius in working-resolution pixels (640-px long edge by default)."""
-    fine: Literal["auto", "learned", "window", "none"] = "auto"
-    fine_confidence: float = 0.25
-    """Minimum confidence of a learned fine offset (XFeat's default)."""
-    min_alpha: float = 0.5
+class RefineConfig:
+    iters: int = 1
+    """Render-and-match rounds."""
+    long_edge: int = 640
+    """Working resolution of render-and-match (sides rounded to multiples of 32). Smaller queries are
+    enlarged and the map rendered at this size: the 1/8 matching grid errs by a few pixels whatever the
+    size (on the synthetic scene's true Gaussians, 160x120 queries refine to 0.6 deg at their own size
+    and to 0.13 deg at 640)."""
+    reproj: float = 8.0
+    """RANSAC threshold of render-and-match in pixels for a 640-px working long edge, scaled likewise."""
+    min_inliers: int = 15
+    """Fewest PnP inliers for a render-and-match round's pose."""
+    dense: DenseMatchConfig = field(default_factory=DenseMatchConfig)
+    align: AlignConfig = field(default_factory=AlignConfig)
+    """The final direct alignment (after the render-and-match rounds)."""
+    background: float = 0.5
+    """Grey level behind the render (uncovered pixels never match: their cells are masked)."""
 
 
-def dual_softmax_mnn(a: Tensor, b: Tensor, temperature: float, threshold: float, valid_b=None) -> Tuple[Tensor, Tensor, Tensor]:
-    """Mutual nearest neighbours under dual-softmax confidence, batched.
+class Refiner:
+    def __init__(self, model, frame: SimilarityTransform, extractor: Extractor, cfg: RefineConfig):
+        """`model` renders the map like `UlflocModel.render` (model-frame OpenCV viewmats); `frame` maps
+        dataset poses and points to the model's frame."""
+        self.model, self.frame, self.extractor, self.cfg = model, frame, extractor, cfg
 
-    Args:
-        a: [B,N,D], b: [B,M,D] L2-normalised features; valid_b: [B,M] bool (invalid columns never match).
-    Returns:
-        batch ids, row ids, column ids of the matches.
-    """
-    sim = a @ b.transpose(1, 2) / temperature
-    if valid_b is not None:
-        sim = sim.masked_fill(~valid_b[:, None, :], float("-inf"))
-    conf = F.softmax(sim, 1) * F.softmax(sim, 2)
-    conf = torch.nan_to_num(conf, nan=0.0)
-    row = conf.argmax(2, keepdim=True)
-    col = conf.argmax(1, keepdim=True)
-    mutual = torch.zeros_like(conf, dtype=torch.bool)
-    mutual.scatter_(2, row, True)
-    mutual &= torch.zeros_like(mutual).scatter_(1, col, True)
-    mutual &= conf > threshold
-    return torch.nonzero(mutual, as_tuple=True)
+    def working_size(self, W: int, H: int) -> Tuple[int, int]:
+        """Render-and-match resolution: long edge `long_edge`, sides multiples of 32."""
+        s = self.cfg.long_edge / max(W, H)
+        return max(32, round(W * s / 32) * 32), max(32, round(H * s / 32) * 32)
 
+    def render(self, pose: np.ndarray, K: np.ndarray, W: int, H: int):
+        """The map seen from `pose` (dataset w2c) with pinhole K at W x H: RGB [3,H,W] on a grey
+        background, depth [H,W] (model units), alpha [H,W], and the model-frame viewmat [4,4]."""
+        view = self.frame.viewmat_to_model(torch.from_numpy(pose)).float().to(self.extractor.device)
+        return (*self.render_view(view, torch.as_tensor(K).float(), W, H), view)
 
-def dense_matches(fq_raw: Tensor, fr_raw: Tensor, render_alpha: Tensor, cfg: DenseMatchConfig,
-                  extractor: Extractor) -> Tuple[Tensor, Tensor, dict]:
-    """Pixel matches between a query and a render at working resolution.
+    def render_view(self, view: torch.Tensor, K: torch.Tensor, W: int, H: int):
+        """`render` at a model-frame viewmat [4,4]: RGB [3,H,W], depth [H,W], alpha [H,W]."""
+        with torch.no_grad():
+            render, alpha, _ = self.model.render(view[None], K.to(view.device)[None], W, H, "RGB+ED")
+        rgb = (render[0, ..., :3] + (1 - alpha[0]) * self.cfg.background).clamp(0, 1).permute(2, 0, 1)
+        return rgb, render[0, ..., 3], alpha[0, ..., 0]
 
-    Args:
-        fq_raw, fr_raw: [D,h,w] raw dense features of query and render (1/8 of the working size H x W).
-        render_alpha: [H,W] rendered opacity.
-    Returns:
-        query pixels [M,2], render pixels [M,2] (continuous, centres at +0.5), and counts per stage.
-    """
-    fq, fr = F.normalize(fq_raw, dim=0), F.normalize(fr_raw, dim=0)
-    D, h, w = fq.shape
-    H, W = render_alpha.shape
-    sx, sy = W / w, H / h
-    cell_alpha = F.interpolate(render_alpha[None, None], (h, w), mode="area")[0, 0].reshape(-1)
-    _, iq, ir = dual_softmax_mnn(fq.reshape(D, -1).T[None], fr.reshape(D, -1).T[None], cfg.temperature,
-                                 cfg.coarse_threshold, (cell_alpha >= cfg.min_alpha)[None])
-    stats = {"coarse_matches": len(iq)}
-    cell = lambda i: torch.stack([(i % w).float(), (i // w).float()], -1)  # noqa: E731
-    scale = torch.tensor([sx, sy], device=fq.device)
-    if cfg.use_lgcv and len(iq):
-        keep = lgcv((cell(iq) + 0.5) * scale, (cell(ir) + 0.5) * scale, cfg.lgcv_k, cfg.lgcv_tau_a, cfg.lgcv_tau_s,
-                    cfg.lgcv_min_support, cfg.lgcv_radius)
-        iq, ir = iq[keep], ir[keep]
-    stats["after_lgcv"] = len(iq)
-    mode = cfg.fine if cfg.fine != "auto" else ("learned" if extractor.has_learned_fine else "window")
-    if mode == "none" or len(iq) == 0:
-        return (cell(iq) + 0.5) * scale, (cell(ir) + 0.5) * scale, stats
-    if mode == "learned":
-        offsets, conf = extractor.fine_offsets(fq_raw.reshape(D, -1).T[iq], fr_raw.reshape(D, -1).T[ir])
-        ok = conf > cfg.fine_confidence
-        px = scale / 8  # working pixels per 1/8-map pixel / 8
-        # The render point is the cell's pixel 3 (centre 3.5), the query point the soft-argmax bin's centre:
-        # matching an image with itself shifted by known sub-pixel amounts, this convention's mean error is
-        # under 0.13 px (0.52 in y on one fox view), where render points at the cell corner were off by
-        # about (-0.5, -0.6) px on every image (scripts/fine_offset_bias.py, 640-px long edge).
-        q_px = (cell(iq[ok]) * 8 + 4 + offsets[ok]) * px
-        r_px = (cell(ir[ok]) * 8 + 3.5) * px
-        stats["fine_matches"] = len(q_px)
-        return q_px, r_px, stats
-    wx, wy = int(round(sx)), int(round(sy))
-    up = lambda f: F.normalize(F.interpolate(f[None], (h * wy, w * wx), mode="bilinear", align_corners=False)[0], dim=0)  # noqa: E731
+    def match_once(self, pose: np.ndarray, fq: torch.Tensor, K: np.ndarray, W: int, H: int):
+        """One render-and-match round from `pose` (dataset w2c). Returns the new pose (None when not
+        accepted), stats and the round's correspondences: query pixels [N,2], points [N,3] (dataset frame)
+        and the RANSAC threshold in query pixels."""
+        dev = self.extractor.device
+        Ww, Hw = self.working_size(W, H)
+        Kw = scale_intrinsics(torch.from_numpy(K), Ww / W, Hw / H)
+        rgb, depth, alpha, view = self.render(pose, Kw.numpy(), Ww, Hw)
+        fr = self.extractor.dense(rgb[None], raw=True)[0]
+        q_px, r_px, stats = dense_matches(fq, fr, alpha, self.cfg.dense, self.extractor)
+        X, ok = lift(r_px.double(), depth.double(), alpha.double(), Kw.double().to(dev), view.double(),
+                     self.cfg.dense.min_alpha)
+        p3d = self.frame.points_to_dataset(X.cpu()).numpy()
+        p2d = (q_px[ok].double().cpu() * torch.tensor([W / Ww, H / Hw], dtype=torch.float64)).numpy()
+        thr = self.cfg.reproj * max(Ww, Hw) / 640 * W / Ww  # in query pixels
+        stats["correspondences"] = len(p2d)
+        res = solve_pnp(p2d, p3d, K, W, H, thr, max_iterations=1000, min_iterations=100)
+        stats["inliers"] = 0 if res is None else res.num_inliers
+        stats["previous_pose_inliers"] = count_inliers(pose, p2d, p3d, K, thr)
+        stats["accepted"] = res is not None and res.num_inliers >= max(self.cfg.min_inliers, stats["previous_pose_inliers"])
+        if res is not None:
+            stats["pose_w2c"] = res.w2c.tolist()
+        return (res.w2c if stats["accepted"] else None), stats, (p2d, p3d, thr)
 
-    def windows(f: Tensor, idx: Tensor) -> Tensor:  # [D,h*wy,w*wx] -> [M, wy*wx, D]
-        f = f.reshape(D, h, wy, w, wx).permute(1, 3, 2, 4, 0).reshape(h * w, wy * wx, D)
-        return f[idx]
+    def render_and_match(self, pose: np.ndarray, image: torch.Tensor, K: np.ndarray):
+        """`iters` rounds from `pose` (dataset w2c) for an image [3,H,W] in [0,1] with pinhole K: the final
+        pose, each round's stats and the last round's correspondences (see `match_once`)."""
+        H, W = image.shape[-2:]
+        Ww, Hw = self.working_size(W, H)
+        resized = F.interpolate(image[None], (Hw, Ww), mode="bicubic", align_corners=False, antialias=True).clamp(0, 1)
+        fq = self.extractor.dense(resized, raw=True)[0]
+        rounds = []
+        for _ in range(self.cfg.iters):
+            new, stats, matches = self.match_once(pose, fq, K, W, H)
+            rounds.append(stats)
+            pose = new if new is not None else pose
+        return pose, rounds, matches
 
-    b, pq, pr = dual_softmax_mnn(windows(up(fq), iq), windows(up(fr), ir), cfg.temperature, cfg.fine_threshold)
-    off = lambda p: torch.stack([(p % wx).float(), (p // wx).float()], -1)  # noqa: E731
-    win = torch.tensor([wx, wy], device=fq.device, dtype=torch.float32)
-    q_px = (cell(iq[b]) * win + off(pq) + 0.5) * torch.tensor([sx / wx, sy / wy], device=fq.device)
-    r_px = (cell(ir[b]) * win + off(pr) + 0.5) * torch.tensor([sx / wx, sy / wy], device=fq.device)
-    stats["fine_matches"] = len(q_px)
-    return q_px, r_px, stats
+    def align(self, image: torch.Tensor, K: np.ndarray, poses: List[np.ndarray]) -> Tuple[np.ndarray, dict]:
+        """Direct alignment of an image [3,H,W] in [0,1] with pinhole K, from the best fitting of the
+        earlier stages' poses (dataset w2c); at most `align.long_edge` pixels (never enlarged)."""
+        H, W = image.shape[-2:]
+        s = min(1.0, self.cfg.align.long_edge / max(W, H))
+        Wa, Ha = max(1, round(W * s)), max(1, round(H * s))
+        query = image if s == 1 else F.interpolate(image[None], (Ha, Wa), mode="area")[0]
+        Ka = scale_intrinsics(torch.from_numpy(K), Wa / W, Ha / H).float().to(image.device)
+        views = [self.frame.viewmat_to_model(torch.from_numpy(p)).float().to(image.device) for p in poses]
+        view, stats = align(lambda v: self.render_view(v, Ka, Wa, Ha), query, Ka, views, self.cfg.align)
+        return nearest_rotation(self.frame.viewmat_to_dataset(view.double().cpu()).numpy()), stats
 
+    def refine(self, pose: np.ndarray, image: torch.Tensor, K: np.ndarray) -> Tuple[np.ndarray, dict, Optional[str]]:
+        """Both stages from a coarse pose (dataset w2c) for an image [3,H,W] in [0,1] with pinhole K.
 
-def lift(pixels: Tensor, depth: Tensor, alpha: Tensor, K: Tensor, viewmat: Tensor, min_alpha: float = 0.5) -> Tuple[Tensor, Tensor]:
-    """Back-projects render pixels to world points with the rendered depth (nearest pixel).
-
-    Args:
-        pixels: [M,2] continuous pixels. depth, alpha: [H,W]. K: [3,3]. viewmat: [4,4] w2c.
-    Returns:
-        points [M',3] in the viewmat's world frame and the mask [M] of pixels with valid depth.
-    """
-    H, W = depth.shape
-    ix, iy = pixels[:, 0].long().clamp(0, W - 1), pixels[:, 1].long().clamp(0, H - 1)
-    z, a = depth[iy, ix], alpha[iy, ix]
-    ok = (a >= min_alpha) & (z > 0) & torch.isfinite(z)
-    uv1 = torch.cat([pixels[ok], torch.ones_like(pixels[ok, :1])], -1)
-    cam = (uv1 @ torch.linalg.inv(K).T) * z[ok, None]
-    c2w = torch.linalg.inv(viewmat)
-    return cam @ c2w[:3, :3].T + c2w[:3, 3], ok
+        Returns:
+            the refined pose; per stage its stats, how far it moved the pose (distance, degrees) and its
+            time in seconds; and, when the renders do not support the pose, why (the pose is then not
+            to be reported): no render-and-match round found `min_inliers`, and the first round's dense
+            correspondences agree with the coarse pose fewer times.
+        """
+        out: dict = {}
+        coarse, matches = pose, None
+        if self.cfg.iters > 0:
+            t0 = time.perf_counter()
+            pose, rounds, matches = self.render_and_match(pose, image, K)
+            out["render_and_match"] = {"rounds": rounds, "moved": pose_error(pose, coarse),
+                                       "seconds": time.perf_counter() - t0}
+            if not any(r["accepted"] for r in rounds) and rounds[0]["previous_pose_inliers"] < self.cfg.min_inliers:
+                r = rounds[0]
+                return coarse, out, (f"render at the coarse pose: {r['previous_pose_inliers']} of {r['correspondences']} "
+                                     f"dense matches agree with it, PnP finds {r['inliers']} (< {self.cfg.min_inliers})")
+        if self.cfg.align.rounds > 0:
+            t0 = time.perf_counter()
+            before = pose
+            pose, stats = self.align(image, K, [coarse, pose] if self.cfg.iters > 0 else [coarse])
+            if matches is not None:
+                # The matches are evidence the photometric fit never saw: a pose that explains far fewer
+                # of them than the matched pose has drifted into a flaw of the map.
+                support = [count_inliers(p, matches[0], matches[1], K, matches[2]) for p in (pose, before)]
+                stats["match_support"] = support
+                if support[0] < self.cfg.align.min_match_support * support[1]:
+                    pose, stats["stopped"] = before, stats["stopped"] + "; undone: contradicts the matches"
+            out["align"] = {**stats, "moved": pose_error(pose, before), "seconds": time.perf_counter() - t0}
+        return pose, out, None

@@ -11,6 +11,8 @@ from typing import Dict, Literal, Tuple
 
 from torch import Tensor
 
+from ..common.errors import UserError
+
 Backend = Literal["auto", "gsplat", "torch"]
 
 
@@ -21,7 +23,7 @@ def resolve_backend(backend: Backend, is_cuda: bool) -> Literal["gsplat", "torch
     if backend == "auto":
         return "gsplat" if is_cuda else "torch"
     if backend not in ("gsplat", "torch"):
-        raise ValueError(f"unknown rasterizer backend {backend!r} (expected auto, gsplat or torch)")
+        raise UserError(f"unknown rasterizer backend {backend!r} (expected auto, gsplat or torch; see ULFLOC_RASTERIZER)")
     return backend
 
 

@@ -9,8 +9,6 @@
 
 from __future__ import annotations
 
-import json
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,8 +20,9 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 from typing_extensions import Annotated
 
+from ..common.errors import UserError, reported
 from ..landmarks.build import LandmarkConfig
-from ..localization.localize import LocalizeConfig
+from ..localization.localizer import LocalizeConfig
 
 CONSOLE = Console()
 Flat = tyro.conf.arg(name="")
@@ -48,13 +47,16 @@ class BuildLandmarks:
     """Landmark file (default: landmarks.pt beside config.yml)."""
     settings: Annotated[LandmarkConfig, Flat] = field(default_factory=LandmarkConfig)
     device: Optional[str] = None
+    """Torch device (default: cuda when available, else cpu)."""
     data: Optional[Path] = None
     """Dataset folder, if it moved since training."""
 
     def main(self) -> Path:
+        from ..features import load_extractor
         from ..landmarks.build import RenderedViews, build_landmarks
         from ..loading import load_map
 
+        load_extractor(self.settings.features, 1, self.settings.superpoint_weights)  # refuses a bad choice first
         tm = load_map(self.load_config, self.device, self.data)
         n = len(RenderedViews(tm, "cpu"))
         with _progress() as bar:
@@ -73,35 +75,53 @@ class Consistency:
     """The feature-consistency diagnostic of a landmark file: GWFF against the uniform mean (PNG + JSON)."""
 
     load_config: Path
+    """config.yml of an `ns-train ulfloc` run."""
     output_dir: Path
+    """Folder for consistency.json and consistency.png."""
     landmarks: Optional[Path] = None
+    """Landmark file (default: landmarks.pt beside config.yml)."""
     superpoint_weights: Optional[Path] = None
+    """MagicLeap's superpoint_v1.pth, for landmarks built with SuperPoint."""
     device: Optional[str] = None
+    """Torch device (default: cuda when available, else cpu)."""
     data: Optional[Path] = None
+    """Dataset folder, if it moved since training."""
 
     def main(self) -> dict:
+        from ..common.results import write_json
         from ..evaluation.plots import consistency_histogram
         from ..landmarks.build import consistency_report, consistency_summary
         from ..landmarks.io import Landmarks
         from ..loading import load_map
 
-        lm = Landmarks.load(self.landmarks or _default_landmarks(self.load_config))
-        values = consistency_report(load_map(self.load_config, self.device, self.data), lm, self.device,
-                                    self.superpoint_weights)
+        tm = load_map(self.load_config, self.device, self.data)
+        lm = _checked_landmarks(self.landmarks or _default_landmarks(self.load_config), tm)
+        values = consistency_report(tm, lm, self.device, self.superpoint_weights)
         summary = consistency_summary(values)
         self.output_dir.mkdir(parents=True, exist_ok=True)
-        (self.output_dir / "consistency.json").write_text(json.dumps(summary, indent=1))
+        write_json(self.output_dir / "consistency.json", summary)
         consistency_histogram(values, self.output_dir / "consistency.png")
         CONSOLE.print(summary)
         return summary
 
 
+def _checked_landmarks(path: Path, tm):
+    """The landmark file, refused unless it was built from this map in this frame."""
+    from ..landmarks.io import Landmarks
+
+    lm = Landmarks.load(path)
+    lm.check_map(tm.frame.points_to_dataset(tm.model.means.detach().double().cpu()), path)
+    return lm
+
+
 @dataclass
 class Localize:
-    """Localize queries: coarse PnP against the landmarks, then render-and-match refinement."""
+    """Localize queries: coarse PnP against the landmarks, then render-and-match and direct alignment."""
 
     load_config: Path
+    """config.yml of an `ns-train ulfloc` run."""
     output_dir: Path
+    """Folder for the outputs (run.json, results, poses.txt, summary.json); an interrupted run resumes in it."""
     landmarks: Optional[Path] = None
     """Landmark file (default: landmarks.pt beside config.yml)."""
     queries: str = "test"
@@ -110,6 +130,7 @@ class Localize:
     """For a query folder: hloc's 'name MODEL W H params...' lines."""
     settings: Annotated[LocalizeConfig, Flat] = field(default_factory=LocalizeConfig)
     superpoint_weights: Optional[Path] = None
+    """MagicLeap's superpoint_v1.pth, for landmarks built with SuperPoint."""
     thresholds: Literal["indoor", "outdoor"] = "indoor"
     """Recall thresholds: indoor 5cm/5deg, 2cm/2deg, 1cm/1deg; outdoor 50cm/5deg, 15cm/5deg, 10cm/5deg."""
     scene_units: bool = False
@@ -117,89 +138,103 @@ class Localize:
     pictures: bool = False
     """Also write PNGs: query beside the render at the final pose with the coarse inliers, and the error curve."""
     device: Optional[str] = None
+    """Torch device (default: cuda when available, else cpu; under torchrun cuda:LOCAL_RANK)."""
     data: Optional[Path] = None
+    """Dataset folder, if it moved since training."""
 
     def main(self) -> Optional[dict]:
         """Under torchrun each process takes a shard of the queries on its own GPU (LOCAL_RANK) and rank 0
         writes the merged outputs; other ranks return None."""
+        from dataclasses import asdict
+
         import torch
 
-        from ..dataparsers.base import DatasetError
+        from ..common.results import write_json
         from ..features import load_extractor
-        from ..landmarks.io import Landmarks
         from ..loading import load_map
         from ..localization.distributed import Shard
-        from ..localization.localize import Localizer, folder_queries, run_queries, split_queries
+        from ..localization.localizer import Localizer
+        from ..localization.queries import folder_queries, split_queries
+        from ..localization.run import describe_run, results_of, run_queries
 
+        if self.queries != "test" and self.intrinsics is None:
+            raise UserError(f"{self.queries}: a query folder needs --intrinsics")
         shard = Shard.from_env()
         device = self.device or (f"cuda:{shard.local_rank}" if torch.cuda.is_available() else "cpu")
-        lm = Landmarks.load(self.landmarks or _default_landmarks(self.load_config))
         tm = load_map(self.load_config, device, self.data)
+        landmarks = self.landmarks or _default_landmarks(self.load_config)
+        lm = _checked_landmarks(landmarks, tm)
+        if self.queries == "test":
+            queries, described = split_queries(tm.split_outputs("test")), {"split": "test"}
+        else:
+            queries = folder_queries(Path(self.queries), self.intrinsics)
+            described = {"folder": str(Path(self.queries).resolve()), "intrinsics": str(self.intrinsics.resolve())}
         ext = load_extractor(lm.info.get("features", "xfeat"), self.settings.num_keypoints, self.superpoint_weights, device)
         pictures = self.output_dir / "pictures" if self.pictures else None
         loc = Localizer(lm, ext, self.settings, tm.model, tm.frame, pictures)
-        if self.queries == "test":
-            queries = list(split_queries(tm.split_outputs("test"), shard))
-        else:
-            if self.intrinsics is None:
-                raise DatasetError(f"{self.queries}: a query folder needs --intrinsics")
-            queries = list(folder_queries(Path(self.queries), self.intrinsics, shard))
+        run = describe_run(asdict(self.settings), self.load_config, tm.checkpoint, tm.step, landmarks, described)
         with _progress() as bar:
-            task = bar.add_task(f"localizing (process {shard.rank + 1} of {shard.world_size})", total=len(queries))
-            summary = run_queries(loc, queries, self.output_dir, self.thresholds, self.scene_units,
+            task = bar.add_task(f"localizing (process {shard.rank + 1} of {shard.world_size})",
+                                total=sum(shard.takes(q.index) for q in queries))
+            summary = run_queries(loc, queries, self.output_dir, run, self.thresholds, self.scene_units,
                                   progress=lambda: bar.advance(task), shard=shard)
         shard.close()
         if summary is None:
             return None
         if device.startswith("cuda"):
             summary["peak_gpu_memory_mib"] = torch.cuda.max_memory_allocated(device) / 2**20
-            (self.output_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+            write_json(self.output_dir / "summary.json", summary)
         if pictures is not None:
             from ..evaluation.plots import error_curve
 
-            error_curve(json.loads((self.output_dir / "results.json").read_text()), pictures / "error_curve.png",
-                        self.scene_units)
+            error_curve(results_of(self.output_dir / "results.json"), pictures / "error_curve.png", self.scene_units)
         print_summary(summary, self.output_dir)
         return summary
 
 
 @dataclass
 class Evaluate:
-    """Score an hloc-format poses file against ground truth (a run's query split, or another poses file)."""
+    """Score an hloc-format poses file against ground truth: a run's query split (read by its dataparser;
+    no checkpoint is loaded) or another poses file."""
 
     poses: Path
+    """The poses to score: hloc's 'name qw qx qy qz tx ty tz' (world-to-camera) lines."""
     load_config: Optional[Path] = None
     """Ground truth from this run's query split."""
     gt: Optional[Path] = None
     """Ground truth as an hloc-format poses file."""
     thresholds: Literal["indoor", "outdoor"] = "indoor"
+    """Recall thresholds: indoor 5cm/5deg, 2cm/2deg, 1cm/1deg; outdoor 50cm/5deg, 15cm/5deg, 10cm/5deg."""
     scene_units: bool = False
+    """Report translations in scene units (datasets without metric scale) instead of cm."""
     output: Optional[Path] = None
-    """summary.json to write (default: beside the poses file)."""
+    """Where to write the scores (default: evaluation.json beside the poses file; never localize's summary.json)."""
     data: Optional[Path] = None
+    """Dataset folder, if it moved since training."""
 
     def main(self) -> dict:
-        from ..dataparsers.base import DatasetError
-        from ..evaluation.metrics import THRESHOLDS, pose_error, summarize
-        from ..evaluation.poses import read_poses
+        from ..common.poses import read_poses
+        from ..common.results import write_json
+        from ..evaluation.metrics import evaluate_poses
 
         est = read_poses(self.poses)
         if self.gt is not None:
             gt = read_poses(self.gt)
         elif self.load_config is not None:
-            from ..loading import load_map
-            from ..localization.localize import split_queries
+            from ..loading import load_dataparser
+            from ..localization.queries import split_queries
 
-            outputs = load_map(self.load_config, "cpu", self.data).split_outputs("test")
-            gt = {q.name: q.gt_w2c for q in split_queries(outputs)}
+            gt = {q.name: q.gt_w2c for q in split_queries(load_dataparser(self.load_config, self.data).get_dataparser_outputs("test"))}
         else:
-            raise DatasetError("evaluate needs --gt or --load-config for the ground truth")
-        unit_scale, unit = (1.0, "units") if self.scene_units else (100.0, "cm")
-        errors = [pose_error(est[n], T) if n in est else None for n, T in gt.items()]
-        summary = {"refined": summarize(errors, THRESHOLDS[self.thresholds], unit_scale, unit),
-                   "missing": sorted(set(gt) - set(est))}
-        out = self.output or self.poses.parent / "summary.json"
-        out.write_text(json.dumps(summary, indent=1))
+            raise UserError("evaluate needs --gt or --load-config for the ground truth")
+        summary = evaluate_poses(est, gt, self.thresholds, self.scene_units, str(self.poses))
+        if summary["unmatched"]:
+            CONSOLE.print(f"[yellow]{len(summary['unmatched'])} of {len(est)} poses name no ground-truth image "
+                          f"(e.g. {summary['unmatched'][0]!r}); they are not scored")
+        out = self.output or self.poses.parent / "evaluation.json"
+        if out.name == "summary.json" and (out.parent / "run.json").is_file():
+            raise UserError(f"{out}: that is localize's summary; write the evaluation elsewhere (--output)")
+        write_json(out, summary)
         print_summary(summary, out.parent)
         return summary
 
@@ -209,9 +244,11 @@ class Demo:
     """The whole pipeline on the embedded synthetic scene: generate, train, build landmarks, localize."""
 
     output_dir: Path = Path("outputs/demo")
+    """Folder for the scene, the run and the localization outputs."""
     steps: Optional[int] = None
     """Training iterations (default: 3000 on a GPU, 400 with the CPU rasterizer)."""
     device: Optional[str] = None
+    """Torch device (default: cuda when available, else cpu)."""
 
     def main(self) -> dict:
         import torch
@@ -231,29 +268,27 @@ class Demo:
         config_path = train(cfg)
         CONSOLE.rule("3/4 landmarks")
         BuildLandmarks(config_path, device=device).main()
-        CONSOLE.rule("4/4 localization")
-        # The tests' settings. On the CPU the 160x120 queries are refined at 320 px: 640-px renders of the
-        # short-trained map are slow there, and were less accurate (0.65 against 0.33 deg from 2 deg off).
-        settings = LocalizeConfig(mutual=True, min_inliers=10, refine_iters=2,
-                                  refine_long_edge=640 if device.startswith("cuda") else 320)
-        summary = Localize(config_path, self.output_dir / "localization", settings=settings, device=device).main()
+        CONSOLE.rule("4/4 localization (ns-localize localize's defaults)")
+        summary = Localize(config_path, self.output_dir / "localization", device=device).main()
         CONSOLE.print(f"demo finished in {time.perf_counter() - t0:.0f} s; run: {config_path.parent}")
         return summary
 
 
 def print_summary(summary: dict, where: Path) -> None:
+    unit = summary["units"]["translation"]
     table = Table(title="localization summary")
-    for col in ("stage", "queries", "failed", "median t", "median R (deg)", "recall"):
+    for col in ("stage", "queries", "failed", f"median t ({unit})", "median R (deg)", "recall"):
         table.add_column(col)
-    for stage in ("coarse", "refined"):
+    fmt = lambda v: "-" if v is None or v == float("inf") else f"{v:.3g}"  # noqa: E731
+    for stage in ("coarse", "final"):
         s = summary.get(stage)
-        if not s:
-            continue
-        t = next(v for k, v in s.items() if k.startswith("median_translation"))
-        unit = next(k for k in s if k.startswith("median_translation")).rsplit("_", 1)[1]
-        rec = ", ".join(f"{k}: {100 * v:.0f}%" for k, v in s["recall"].items())
-        table.add_row(stage, str(s["num_queries"]), str(s["num_failed"]), f"{t:.2f} {unit}", f"{s['median_rotation_deg']:.2f}", rec)
+        if s:
+            rec = ", ".join(f"{k}: {100 * v:.0f}%" for k, v in s["recall"].items())
+            table.add_row(stage, str(s["queries"]), str(s["failed"]), fmt(s["median_translation"]),
+                          fmt(s["median_rotation"]), rec)
     CONSOLE.print(table)
+    if summary.get("failures_by_kind"):
+        CONSOLE.print("failed: " + ", ".join(f"{n} {k}" for k, n in summary["failures_by_kind"].items()))
     if summary.get("seconds_per_query"):
         CONSOLE.print(f"{1 / summary['seconds_per_query']:.2f} queries/s")
     CONSOLE.print(f"outputs in {where}")
@@ -264,16 +299,9 @@ COMMANDS = {"build-landmarks": BuildLandmarks, "localize": Localize, "evaluate":
 
 
 def entrypoint() -> None:
-    from ..dataparsers.base import DatasetError
-    from ..evaluation.poses import PoseFileError
-    from ..landmarks.io import LandmarkFileError
-
     cmd = tyro.extras.subcommand_cli_from_dict(COMMANDS, description=__doc__)
-    try:
+    with reported("ns-localize"):
         cmd.main()
-    except (DatasetError, LandmarkFileError, PoseFileError, FileNotFoundError) as e:
-        print(f"ns-localize: error: {e}", file=sys.stderr)
-        sys.exit(1)
 
 
 if __name__ == "__main__":

@@ -8,10 +8,11 @@ from typing import Dict
 
 import numpy as np
 
-from ..render.geometry import qvec_to_rotmat, rotmat_to_qvec
+from .errors import UserError
+from .geometry import qvec_to_rotmat, rotmat_to_qvec
 
 
-class PoseFileError(ValueError):
+class PoseFileError(UserError):
     """A malformed pose file; the message names the file and the line."""
 
 
@@ -38,10 +39,18 @@ def read_pose_lines(path: Path, extra: int = 0, error=None):
     if not path.is_file():
         raise error(f"{path}: no such pose file")
     fmt = "name qw qx qy qz tx ty tz" + " x" * extra
-    for i, line in enumerate(path.read_text().splitlines()):
-        if not line.strip() or line.startswith("#"):
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError:
+        raise error(f"{path}: not a text file of '{fmt}' lines") from None
+    seen = {}
+    for i, line in enumerate(text.splitlines()):
+        if not line.strip() or line.lstrip().startswith("#"):
             continue
         parts = line.split()
+        if parts[0] in seen:
+            raise error(f"{path}:{i + 1}: {parts[0]!r} is listed again (first on line {seen[parts[0]]})")
+        seen[parts[0]] = i + 1
         try:
             vals = np.array([float(v) for v in parts[1:]])
         except ValueError:

@@ -35,6 +35,24 @@ def rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
     return q if w >= 0 else -q
 
 
+def pose_error(T_est: np.ndarray, T_gt: np.ndarray) -> Tuple[float, float]:
+    """(camera-centre distance, rotation angle in degrees) between two [4,4] world-to-camera poses."""
+    c_est = -T_est[:3, :3].T @ T_est[:3, 3]
+    c_gt = -T_gt[:3, :3].T @ T_gt[:3, 3]
+    # The angle of the relative rotation (projected to the nearest rotation): arccos of the trace loses
+    # precision below ~0.03 deg on float32-rounded matrices.
+    angle = Rotation.from_matrix(T_gt[:3, :3].T @ T_est[:3, :3]).magnitude()
+    return float(np.linalg.norm(c_est - c_gt)), float(np.degrees(angle))
+
+
+def nearest_rotation(w2c: np.ndarray) -> np.ndarray:
+    """[4,4] pose with its rotation block replaced by the nearest rotation (SVD), e.g. after float32."""
+    U, _, Vt = np.linalg.svd(w2c[:3, :3])
+    out = np.array(w2c, dtype=np.float64)
+    out[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    return out
+
+
 def project_points(points: Tensor, viewmats: Tensor, Ks: Tensor) -> Tuple[Tensor, Tensor]:
     """Pinhole projection of world points.
 

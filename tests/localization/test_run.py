@@ -1,0 +1,83 @@
+"""The run folder without a map (a stub localizer): shards, resuming, run.json, the lock, strict JSON."""
+
+import json
+
+import numpy as np
+import pytest
+
+from ulfloc_ns.common.errors import UserError
+from ulfloc_ns.common.queries import Query
+from ulfloc_ns.common.results import QueryResult
+from ulfloc_ns.localization.distributed import Shard
+from ulfloc_ns.localization.run import _append, run_queries
+
+RUN = {"version": "test", "settings": {"refine": {"iters": 1}}, "queries": {"split": "test"}}
+
+
+class StubLocalizer:
+    def __init__(self):
+        self.calls = []
+
+    def localize(self, q: Query) -> QueryResult:
+        self.calls.append(q.name)
+        if q.name == "q0":
+            return QueryResult(q.name, True, pose_w2c=np.eye(4), gt_w2c=np.eye(4), timing_s={"total": 0.5})
+        return QueryResult.failed(q.name, "coarse", "stub", gt_w2c=q.gt_w2c)
+
+
+def queries(n=5):
+    return [Query(f"q{i}", None, np.eye(3), (64, 48), gt_w2c=np.eye(4), index=i) for i in range(n)]
+
+
+def test_shards_partition_the_queries():
+    taken = [[i for i in range(11) if Shard(r, 3).takes(i)] for r in range(3)]
+    assert sorted(sum(taken, [])) == list(range(11)) and taken[1] == [1, 4, 7, 10]
+
+
+def test_resume_skips_queries_finished_by_any_rank(tmp_path):
+    # An interrupted 2-process run: rank 1 finished q1, its line for q3 was cut mid-write.
+    done = QueryResult.failed("q1", "input", "done by rank 1", gt_w2c=np.eye(4)).to_json()
+    (tmp_path / "results.rank1.jsonl").write_text(json.dumps(done) + '\n{"name": "q3", "succ')
+    stub = StubLocalizer()
+    summary = run_queries(stub, queries(), tmp_path, RUN)
+    assert stub.calls == ["q0", "q2", "q3", "q4"]
+    assert summary["failures"]["q1"] == "done by rank 1" and summary["num_queries"] == 5
+    assert summary["failures_by_kind"] == {"coarse": 3, "input": 1}
+    assert [r["name"] for r in json.loads((tmp_path / "results.json").read_text())] == [q.name for q in queries()]
+
+
+def test_a_cut_line_is_removed_before_appending(tmp_path):
+    log = tmp_path / "results.jsonl"
+    log.write_text(json.dumps(QueryResult.failed("q1", "input", "x").to_json()) + '\n{"name": "q2", "su')
+    stub = StubLocalizer()
+    run_queries(stub, queries(3), tmp_path, RUN)
+    lines = log.read_text().splitlines()
+    assert stub.calls == ["q0", "q2"] and len(lines) == 3 and all(json.loads(ln) for ln in lines)
+
+
+def test_summary_is_strict_json_with_units(tmp_path):
+    run_queries(StubLocalizer(), queries(), tmp_path, RUN, scene_units=True)
+    text = (tmp_path / "summary.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    s = json.loads(text)
+    assert s["units"] == {"translation": "scene units", "rotation": "deg"} and s["thresholds"]["set"] == "indoor"
+    assert s["final"]["median_translation"] is None and s["final"]["recall"]["0.05units/5deg"] == 0.2  # 1 of 5
+
+
+def test_resuming_with_other_settings_is_refused(tmp_path):
+    run_queries(StubLocalizer(), queries(2), tmp_path, RUN)
+    other = {**RUN, "settings": {"refine": {"iters": 3}}}
+    with pytest.raises(UserError, match=r"other settings \(settings.refine.iters: 1 -> 3\).*delete the folder"):
+        run_queries(StubLocalizer(), queries(2), tmp_path, other)
+    stub = StubLocalizer()
+    run_queries(stub, queries(3), tmp_path, RUN)  # the same run resumes: only the new query runs
+    assert stub.calls == ["q2"]
+
+
+def test_output_folder_problems_are_user_errors(tmp_path):
+    (tmp_path / "file").write_text("")
+    with pytest.raises(UserError, match="the output folder is a file"):
+        run_queries(StubLocalizer(), queries(1), tmp_path / "file", RUN)
+    with _append(tmp_path / "results.jsonl"):  # a second process on the same folder
+        with pytest.raises(UserError, match="another process is writing"):
+            run_queries(StubLocalizer(), queries(1), tmp_path, RUN)

@@ -1,0 +1,67 @@
+"""A query: one image to localize, its camera and (for a dataset split) its ground truth. Images are
+read when a query runs (`load`), so a long list costs no memory and resuming reads nothing it skips."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional, Tuple
+
+import numpy as np
+from PIL import Image
+
+from .cameras import undistort
+from .errors import UserError
+
+MIN_SIDE = 32
+"""Smallest image side that can be localized (the extractors work on a 1/8 grid)."""
+
+
+def read_image(path: Path) -> np.ndarray:
+    """[H,W,3] uint8 RGB of an image file (decoded as nerfstudio decodes training images, with PIL).
+
+    Raises:
+        UserError naming the file when it is missing, not an image, or truncated.
+    """
+    try:
+        with Image.open(path) as im:
+            im.load()  # decodes everything: a truncated file raises here
+            return np.array(im.convert("RGB"))
+    except FileNotFoundError:
+        raise UserError(f"{path}: no such image") from None
+    except (OSError, ValueError, Image.DecompressionBombError) as e:
+        raise UserError(f"{path}: cannot read the image ({e})") from None
+
+
+@dataclass
+class Query:
+    name: str
+    path: Optional[Path]
+    K: np.ndarray
+    """[3,3] pinhole intrinsics of the image as stored (before undistortion)."""
+    size: Tuple[int, int]
+    """(W, H) that the intrinsics are for."""
+    dist: Optional[np.ndarray] = None
+    """OpenCV distortion coefficients, or None for a pinhole image."""
+    gt_w2c: Optional[np.ndarray] = None
+    index: int = 0
+    """Position in the full query list (the order of the outputs)."""
+    error: Optional[str] = None
+    """A problem known before the image is read (a malformed intrinsics line, say)."""
+
+    def load(self) -> Tuple[np.ndarray, np.ndarray]:
+        """The undistorted image [H,W,3] uint8 RGB and its pinhole K [3,3].
+
+        Raises:
+            UserError naming the file when it cannot be read, is smaller than the intrinsics say, or is
+            too small to localize.
+        """
+        if self.error is not None:
+            raise UserError(self.error)
+        image = read_image(self.path)
+        H, W = image.shape[:2]
+        if (W, H) != tuple(self.size):
+            raise UserError(f"{self.path}: the image is {W}x{H}, its intrinsics say {self.size[0]}x{self.size[1]}")
+        if min(W, H) < MIN_SIDE:
+            raise UserError(f"{self.path}: {W}x{H} is too small to localize (sides of at least {MIN_SIDE} px)")
+        return undistort(image, self.K, self.dist)

@@ -1,0 +1,139 @@
+"""Dense matching of a query with a render of the map, for render-and-match refinement (`refine.py`):
+match dense features coarse to fine, then lift the render's pixels with its depth.
+
+Coarse matching is on the 1/8 grid (dual-softmax at temperature T, mutual nearest neighbours, render
+cells that the model covers only); LGCV removes inconsistent coarse matches. The fine stage then
+places each match inside its 8x8 cells, in one of two ways:
+- `window` (the paper's): the pair of 8x8 windows is matched again at full working resolution on
+  bilinearly upsampled features, dual-softmax and mutual nearest neighbours within the pair;
+- `learned`: the extractor's own fine head (XFeat*'s fine matcher) predicts the sub-cell offset.
+Upsampled features carry no information below the cell size, so `window` pulls matches towards the
+render's own grid; `auto` uses `learned` where the extractor has one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from ..features import Extractor
+from .lgcv import lgcv
+
+
+@dataclass
+class DenseMatchConfig:
+    temperature: float = 0.1
+    coarse_threshold: float = 0.0
+    """Minimum dual-softmax confidence of a coarse match."""
+    fine_threshold: float = 0.0
+    use_lgcv: bool = True
+    lgcv_k: int = 8
+    lgcv_tau_a: float = 0.9659
+    lgcv_tau_s: float = 0.1
+    lgcv_min_support: int = 4
+    lgcv_radius: float = 50.0
+    """Neighbour radius in working-resolution pixels (640-px long edge by default)."""
+    fine: Literal["auto", "learned", "window", "none"] = "auto"
+    fine_confidence: float = 0.25
+    """Minimum confidence of a learned fine offset (XFeat's default)."""
+    min_alpha: float = 0.5
+
+
+def dual_softmax_mnn(a: Tensor, b: Tensor, temperature: float, threshold: float, valid_b=None) -> Tuple[Tensor, Tensor, Tensor]:
+    """Mutual nearest neighbours under dual-softmax confidence, batched.
+
+    Args:
+        a: [B,N,D], b: [B,M,D] L2-normalised features; valid_b: [B,M] bool (invalid columns never match).
+    Returns:
+        batch ids, row ids, column ids of the matches.
+    """
+    sim = a @ b.transpose(1, 2) / temperature
+    if valid_b is not None:
+        sim = sim.masked_fill(~valid_b[:, None, :], float("-inf"))
+    conf = F.softmax(sim, 1) * F.softmax(sim, 2)
+    conf = torch.nan_to_num(conf, nan=0.0)
+    row = conf.argmax(2, keepdim=True)
+    col = conf.argmax(1, keepdim=True)
+    mutual = torch.zeros_like(conf, dtype=torch.bool)
+    mutual.scatter_(2, row, True)
+    mutual &= torch.zeros_like(mutual).scatter_(1, col, True)
+    mutual &= conf > threshold
+    return torch.nonzero(mutual, as_tuple=True)
+
+
+def dense_matches(fq_raw: Tensor, fr_raw: Tensor, render_alpha: Tensor, cfg: DenseMatchConfig,
+                  extractor: Extractor) -> Tuple[Tensor, Tensor, dict]:
+    """Pixel matches between a query and a render at working resolution.
+
+    Args:
+        fq_raw, fr_raw: [D,h,w] raw dense features of query and render (1/8 of the working size H x W).
+        render_alpha: [H,W] rendered opacity.
+    Returns:
+        query pixels [M,2], render pixels [M,2] (continuous, centres at +0.5), and counts per stage.
+    """
+    fq, fr = F.normalize(fq_raw, dim=0), F.normalize(fr_raw, dim=0)
+    D, h, w = fq.shape
+    H, W = render_alpha.shape
+    sx, sy = W / w, H / h
+    cell_alpha = F.interpolate(render_alpha[None, None], (h, w), mode="area")[0, 0].reshape(-1)
+    _, iq, ir = dual_softmax_mnn(fq.reshape(D, -1).T[None], fr.reshape(D, -1).T[None], cfg.temperature,
+                                 cfg.coarse_threshold, (cell_alpha >= cfg.min_alpha)[None])
+    stats = {"coarse_matches": len(iq)}
+    cell = lambda i: torch.stack([(i % w).float(), (i // w).float()], -1)  # noqa: E731
+    scale = torch.tensor([sx, sy], device=fq.device)
+    if cfg.use_lgcv and len(iq):
+        keep = lgcv((cell(iq) + 0.5) * scale, (cell(ir) + 0.5) * scale, cfg.lgcv_k, cfg.lgcv_tau_a, cfg.lgcv_tau_s,
+                    cfg.lgcv_min_support, cfg.lgcv_radius)
+        iq, ir = iq[keep], ir[keep]
+    stats["after_lgcv"] = len(iq)
+    mode = cfg.fine if cfg.fine != "auto" else ("learned" if extractor.has_learned_fine else "window")
+    if mode == "none" or len(iq) == 0:
+        return (cell(iq) + 0.5) * scale, (cell(ir) + 0.5) * scale, stats
+    if mode == "learned":
+        offsets, conf = extractor.fine_offsets(fq_raw.reshape(D, -1).T[iq], fr_raw.reshape(D, -1).T[ir])
+        ok = conf > cfg.fine_confidence
+        px = scale / 8  # working pixels per 1/8-map pixel / 8
+        # The render point is the cell's pixel 3 (centre 3.5), the query point the soft-argmax bin's centre:
+        # matching an image with itself shifted by known sub-pixel amounts, this convention's mean error is
+        # under 0.13 px (0.52 in y on one fox view), where render points at the cell corner were off by
+        # about (-0.5, -0.6) px on every image (scripts/fine_offset_bias.py, 640-px long edge).
+        q_px = (cell(iq[ok]) * 8 + 4 + offsets[ok]) * px
+        r_px = (cell(ir[ok]) * 8 + 3.5) * px
+        stats["fine_matches"] = len(q_px)
+        return q_px, r_px, stats
+    wx, wy = int(round(sx)), int(round(sy))
+    up = lambda f: F.normalize(F.interpolate(f[None], (h * wy, w * wx), mode="bilinear", align_corners=False)[0], dim=0)  # noqa: E731
+
+    def windows(f: Tensor, idx: Tensor) -> Tensor:  # [D,h*wy,w*wx] -> [M, wy*wx, D]
+        f = f.reshape(D, h, wy, w, wx).permute(1, 3, 2, 4, 0).reshape(h * w, wy * wx, D)
+        return f[idx]
+
+    b, pq, pr = dual_softmax_mnn(windows(up(fq), iq), windows(up(fr), ir), cfg.temperature, cfg.fine_threshold)
+    off = lambda p: torch.stack([(p % wx).float(), (p // wx).float()], -1)  # noqa: E731
+    win = torch.tensor([wx, wy], device=fq.device, dtype=torch.float32)
+    q_px = (cell(iq[b]) * win + off(pq) + 0.5) * torch.tensor([sx / wx, sy / wy], device=fq.device)
+    r_px = (cell(ir[b]) * win + off(pr) + 0.5) * torch.tensor([sx / wx, sy / wy], device=fq.device)
+    stats["fine_matches"] = len(q_px)
+    return q_px, r_px, stats
+
+
+def lift(pixels: Tensor, depth: Tensor, alpha: Tensor, K: Tensor, viewmat: Tensor, min_alpha: float = 0.5) -> Tuple[Tensor, Tensor]:
+    """Back-projects render pixels to world points with the rendered depth (nearest pixel).
+
+    Args:
+        pixels: [M,2] continuous pixels. depth, alpha: [H,W]. K: [3,3]. viewmat: [4,4] w2c.
+    Returns:
+        points [M',3] in the viewmat's world frame and the mask [M] of pixels with valid depth.
+    """
+    H, W = depth.shape
+    ix, iy = pixels[:, 0].long().clamp(0, W - 1), pixels[:, 1].long().clamp(0, H - 1)
+    z, a = depth[iy, ix], alpha[iy, ix]
+    ok = (a >= min_alpha) & (z > 0) & torch.isfinite(z)
+    uv1 = torch.cat([pixels[ok], torch.ones_like(pixels[ok, :1])], -1)
+    cam = (uv1 @ torch.linalg.inv(K).T) * z[ok, None]
+    c2w = torch.linalg.inv(viewmat)
+    return cam @ c2w[:3, :3].T + c2w[:3, 3], ok

@@ -1,0 +1,146 @@
+"""The localizer: one query in, one `QueryResult` out.
+
+Per query: detect keypoints, match them to the landmarks, PnP (coarse); then refinement against the map
+(`refine.py`: render-and-match rounds, then direct alignment). A pose is reported only when the
+evidence supports it:
+- coarse: at least `min_inliers` PnP inliers counted over distinct landmarks and distinct keypoints
+  (many keypoints matched to one landmark count once), spread over at least `min_spread` of the image;
+- refinement: a render of the map at the pose must support it: a render-and-match round finds its own
+  `refine.min_inliers`, or its dense correspondences agree with the coarse pose as many times.
+Otherwise the query fails with its reason (`QueryResult.failure_kind`); it never gets a made-up pose.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional, Tuple
+
+import cv2
+import numpy as np
+import torch
+
+from ..common.errors import UserError
+from ..common.geometry import SimilarityTransform
+from ..common.queries import Query
+from ..common.results import QueryResult
+from ..features import Extractor
+from ..landmarks.io import Landmarks
+from .coarse import match_landmarks
+from .pnp import solve_pnp
+from .refine import RefineConfig, Refiner
+
+
+@dataclass
+class LocalizeConfig:
+    num_keypoints: int = 2048
+    """Keypoints detected in each query."""
+    match_threshold: float = 0.0
+    """Minimum cosine similarity of a keypoint-landmark match."""
+    mutual: bool = False
+    """Keep only mutual nearest neighbours between keypoints and landmarks."""
+    coarse_reproj: float = 12.0
+    """RANSAC threshold in pixels for a 640-px long edge (the paper's 12 px on 7-Scenes), scaled with the
+    query's long edge."""
+    min_inliers: int = 15
+    """Fewest coarse PnP inliers for a pose, counted over distinct landmarks and keypoints."""
+    min_spread: float = 0.02
+    """Smallest fraction of the image that the convex hull of the coarse inliers must cover."""
+    refine: RefineConfig = field(default_factory=RefineConfig)
+
+
+@dataclass
+class Coarse:
+    """The coarse stage's outcome: the pose (None on failure), its stats and inlier keypoints [N,2]."""
+
+    pose: Optional[np.ndarray]
+    stats: dict
+    keypoints: np.ndarray
+    failure: Optional[Tuple[str, str]] = None  # (kind, why)
+
+
+class Localizer:
+    def __init__(self, landmarks: Landmarks, extractor: Extractor, cfg: LocalizeConfig, model=None,
+                 frame: Optional[SimilarityTransform] = None, pictures: Optional[Path] = None):
+        """`model` (an UlflocModel, or anything with its `render`) and `frame` (dataset -> model
+        transform) are needed for refinement; `pictures` is a folder for per-query PNGs."""
+        if landmarks.descriptors.shape[1] != extractor.dim:
+            raise UserError(f"the landmarks have {landmarks.descriptors.shape[1]}-D descriptors, {extractor.name} "
+                            f"gives {extractor.dim}-D: localize with the extractor the landmarks were built with")
+        if model is None and (cfg.refine.iters > 0 or cfg.refine.align.rounds > 0):
+            raise UserError("refinement needs the map: pass the model, or set refine.iters and refine.align.rounds to 0")
+        self.cfg, self.extractor, self.pictures = cfg, extractor, pictures
+        self.refiner = Refiner(model, frame, extractor, cfg.refine) if model is not None else None
+        self.lm_xyz = landmarks.xyz.double().numpy()
+        self.lm_desc = landmarks.descriptors.to(extractor.device).float()
+        self.long_edge = landmarks.info.get("long_edge")  # queries are detected at the map's resolution
+
+    def coarse(self, image: torch.Tensor, K: np.ndarray) -> Coarse:
+        """Keypoints matched to landmarks, PnP, and the support test, for an image [3,H,W] in [0,1]."""
+        kp = self.extractor.detect_resized(image, self.long_edge)
+        H, W = image.shape[-2:]
+        stats = {"keypoints": len(kp.keypoints)}
+        none = np.zeros((0, 2))
+        if len(kp.keypoints) < 4:
+            return Coarse(None, stats, none, ("keypoints", f"{len(kp.keypoints)} keypoints"))
+        qi, li = match_landmarks(kp.descriptors, self.lm_desc, self.cfg.match_threshold, self.cfg.mutual)
+        p2d, ids = kp.keypoints[qi].double().cpu().numpy(), li.cpu().numpy()
+        stats["matches"] = len(qi)
+        res = solve_pnp(p2d, self.lm_xyz[ids], K, W, H, self.cfg.coarse_reproj * max(W, H) / 640)
+        stats["inliers"] = 0 if res is None else res.num_inliers
+        if res is None:
+            return Coarse(None, stats, none, ("coarse", f"coarse PnP failed on {len(qi)} matches"))
+        inl = p2d[res.inliers]
+        distinct = min(len(np.unique(ids[res.inliers])), len(np.unique(np.round(inl, 1), axis=0)))
+        hull = cv2.contourArea(cv2.convexHull(inl.astype(np.float32))) if len(inl) >= 3 else 0.0
+        stats.update(distinct_inliers=distinct, spread=hull / (W * H))
+        if distinct < self.cfg.min_inliers:
+            kind = "coarse" if res.num_inliers < self.cfg.min_inliers else "support"
+            return Coarse(None, stats, inl, (kind, f"coarse PnP: {distinct} distinct landmarks among {res.num_inliers} "
+                                                   f"inliers < {self.cfg.min_inliers}"))
+        if stats["spread"] < self.cfg.min_spread:
+            return Coarse(None, stats, inl, ("support", f"coarse PnP: the inliers cover {100 * stats['spread']:.1f} % "
+                                                        f"of the image < {100 * self.cfg.min_spread:g} %"))
+        return Coarse(res.w2c, stats, inl)
+
+    def localize(self, query: Query) -> QueryResult:
+        t0 = time.perf_counter()
+        out = QueryResult(query.name, gt_w2c=query.gt_w2c)
+        try:
+            img, K = query.load()
+        except UserError as e:
+            out.failure, out.failure_kind = str(e), "input"
+            return out
+        image = torch.from_numpy(img).to(self.extractor.device).permute(2, 0, 1).float() / 255.0
+        coarse = self.coarse(image, K)
+        out.stages["coarse"] = coarse.stats
+        out.timing_s["coarse"] = time.perf_counter() - t0
+        if coarse.failure is not None:
+            out.failure_kind, out.failure = coarse.failure
+            return out
+        out.coarse_w2c = pose = coarse.pose
+        if self.refiner is not None:
+            pose, stages, failure = self.refiner.refine(pose, image, K)
+            out.stages.update(stages)
+            out.timing_s.update({k: v["seconds"] for k, v in stages.items()})
+            if failure is not None:
+                out.failure_kind, out.failure = "refinement", failure
+                return out
+        out.success, out.pose_w2c = True, pose
+        out.timing_s["total"] = time.perf_counter() - t0
+        if self.pictures is not None:
+            self.picture(out, img, K, coarse.keypoints)
+        return out
+
+    def picture(self, result: QueryResult, image: np.ndarray, K: np.ndarray, keypoints: np.ndarray) -> None:
+        """The query beside the render at its final pose, with the coarse inliers, titled with the errors."""
+        from ..evaluation.plots import query_and_render
+
+        render = None
+        if self.refiner is not None:
+            H, W = image.shape[:2]
+            rgb = self.refiner.render(result.pose_w2c, K, W, H)[0]
+            render = (rgb.permute(1, 2, 0).cpu().numpy() * 255).astype(np.uint8)
+        name = Path(result.name.replace("/", "_")).stem + ".png"
+        query_and_render(self.pictures / name, image, render, keypoints, result.error)

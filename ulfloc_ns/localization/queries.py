@@ -1,0 +1,71 @@
+"""Where queries come from: a dataset's query split, or a folder of images with hloc's intrinsics file.
+Both give lightweight `Query`s: images are read when their query runs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List
+
+import numpy as np
+from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
+
+from ..common.cameras import parse_intrinsics_line
+from ..common.errors import UserError
+from ..common.queries import Query
+
+IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
+
+
+def split_queries(outputs: DataparserOutputs) -> List[Query]:
+    """A dataparser split as queries: its (already undistorted) image files, pinhole K, and ground truth in
+    the dataset's frame."""
+    c2w = outputs.transform_poses_to_original_space(outputs.cameras.camera_to_worlds, "opencv").double().numpy()
+    Ks = outputs.cameras.get_intrinsics_matrices().double().numpy()
+    sizes = zip(outputs.cameras.width[:, 0].tolist(), outputs.cameras.height[:, 0].tolist())
+    queries = []
+    for i, (name, path, P, K, size) in enumerate(zip(outputs.metadata["names"], outputs.image_filenames, c2w, Ks, sizes)):
+        T = np.eye(4)
+        T[:3] = P
+        queries.append(Query(name, Path(path), K, size, gt_w2c=np.linalg.inv(T), index=i))
+    return queries
+
+
+def folder_queries(folder: Path, intrinsics: Path) -> List[Query]:
+    """The images of a folder with hloc's `name MODEL W H params...` lines (names may contain spaces).
+
+    A line that cannot be used, and an image of the folder without a line, become queries that fail
+    with the reason; a missing folder or file, a file without lines and a name given twice are errors.
+    """
+    if not folder.is_dir():
+        raise UserError(f"{folder}: {'not a folder' if folder.exists() else 'no such folder'} of query images")
+    if not intrinsics.is_file():
+        raise UserError(f"{intrinsics}: {'not a file' if intrinsics.exists() else 'no such intrinsics file'}")
+    try:
+        text = intrinsics.read_text(encoding="utf-8-sig")  # a byte-order mark is not part of the first name
+    except UnicodeDecodeError:
+        raise UserError(f"{intrinsics}: not a text file of 'name MODEL W H params...' lines") from None
+    queries: List[Query] = []
+    seen = {}
+    for n, line in enumerate(text.splitlines(), 1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        where = f"{intrinsics}:{n}"
+        try:
+            name, K, dist, W, H = parse_intrinsics_line(line, where)
+            q = Query(name, folder / name, K, (W, H), dist)
+        except UserError as e:
+            name = line.split()[0]
+            q = Query(name, folder / name, np.eye(3), (0, 0), error=str(e))
+        if name in seen:
+            raise UserError(f"{where}: {name!r} is listed again (first on line {seen[name]})")
+        seen[name] = n
+        queries.append(q)
+    if not queries:
+        raise UserError(f"{intrinsics}: no 'name MODEL W H params...' lines")
+    for path in sorted(folder.rglob("*")):
+        name = str(path.relative_to(folder))
+        if path.suffix.lower() in IMAGE_SUFFIXES and name not in seen:
+            queries.append(Query(name, path, np.eye(3), (0, 0), error=f"{intrinsics}: no line for {path}"))
+    for i, q in enumerate(queries):
+        q.index = i
+    return queries

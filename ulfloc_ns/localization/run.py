@@ -1,0 +1,168 @@
+"""A localization run in an output folder: the resume log, the run's description, and its outputs.
+
+    run.json       what produced the folder: settings, map (config, checkpoint, step), landmark file
+                   (path, sha256), queries, package version; resuming with anything else is refused
+    results.jsonl  one line per finished query, appended and flushed (what resuming reads)
+    results.json   every query's result, in the order of the query list
+    poses.txt      hloc's `name qw qx qy qz tx ty tz` (world-to-camera) for the localized queries
+    summary.json   strict JSON: medians, recalls, failures by kind, time per stage, with units named
+
+Under torchrun each process appends to `results.rank<r>.jsonl`; rank 0 merges every file into the
+outputs a single process writes. Every file is written whole (temporary file, then rename); the log
+is locked while a process appends to it.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import os
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Callable, Dict, Iterator, List, Optional, Sequence
+
+from ..common.errors import UserError
+from ..common.poses import write_poses
+from ..common.queries import Query
+from ..common.results import QueryResult, dumps, write_json
+from ..evaluation.metrics import summarize_results
+from .distributed import Shard
+
+RUN_FILE = "run.json"
+
+
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _flat(d, prefix: str = "") -> Dict[str, object]:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def guard(output_dir: Path, run: dict, write: bool) -> None:
+    """Refuses an output folder that holds another run (different run.json); writes run.json if `write`."""
+    if output_dir.exists() and not output_dir.is_dir():
+        raise UserError(f"{output_dir}: the output folder is a file")
+    path = output_dir / RUN_FILE
+    if path.is_file():
+        try:
+            old = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            raise UserError(f"{path}: not a run description; delete {output_dir} to start fresh") from None
+        a, b = _flat(old), _flat(json.loads(dumps(run)))
+        diff = [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+        if diff:
+            raise UserError(f"{output_dir}: holds a run with other settings ({'; '.join(diff[:6])}"
+                            f"{'; ...' if len(diff) > 6 else ''}); use another --output-dir, or delete the folder to start fresh")
+    elif write:
+        output_dir.mkdir(parents=True, exist_ok=True)
+        write_json(path, run)
+
+
+def read_done(output_dir: Path) -> Dict[str, QueryResult]:
+    """Finished queries of every earlier run in `output_dir`, single-process or sharded."""
+    done = {}
+    for path in [output_dir / "results.jsonl", *sorted(output_dir.glob("results.rank*.jsonl"))]:
+        if not path.is_file():
+            continue
+        for line in path.read_text().splitlines():
+            try:
+                r = QueryResult.from_json(json.loads(line))
+                done[r.name] = r
+            except (json.JSONDecodeError, KeyError, TypeError):
+                continue  # a line cut by an interruption: that query runs again
+    return done
+
+
+@contextmanager
+def _append(log: Path) -> Iterator:
+    """The log opened for appending, locked against a second process; a last line cut by an interruption
+    is removed first, so the next line starts on its own."""
+    f = open(log, "a+b")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.close()
+        raise UserError(f"{log}: another process is writing this output folder") from None
+    try:
+        f.seek(0)
+        data = f.read()
+        if data and not data.endswith(b"\n"):
+            f.truncate(data.rfind(b"\n") + 1)
+        yield f
+    finally:
+        fcntl.flock(f, fcntl.LOCK_UN)
+        f.close()
+
+
+def run_queries(localizer, queries: Sequence[Query], output_dir: Path, run: dict,
+                thresholds: str = "indoor", scene_units: bool = False,
+                progress: Optional[Callable[[], None]] = None, shard: Shard = Shard()) -> Optional[dict]:
+    """Localizes this process's share of `queries` not already finished in `output_dir`, then writes the
+    outputs (rank 0).
+
+    Args:
+        localizer: anything with `localize(Query) -> QueryResult`.
+        run: the run's description (see `describe_run`), kept in run.json and checked when resuming.
+    Returns:
+        the summary (also in summary.json); None on ranks other than 0.
+    """
+    guard(output_dir, run, write=shard.rank == 0)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    done = read_done(output_dir)
+    log = output_dir / ("results.jsonl" if shard.world_size == 1 else f"results.rank{shard.rank}.jsonl")
+    mine = [q for q in queries if shard.takes(q.index)]
+    with _append(log) as f:
+        for q in mine:
+            if q.name not in done:
+                done[q.name] = localizer.localize(q)
+                f.write((dumps(done[q.name].to_json()) + "\n").encode())
+                f.flush()
+                os.fsync(f.fileno())
+            if progress:
+                progress()
+    names = shard.gather_order([(q.index, q.name) for q in mine])
+    if names is None:
+        return None
+    if shard.world_size > 1:  # the other ranks' results are in their files
+        done = read_done(output_dir)
+    results = [done[n] for n in names]
+    if shard.world_size > 1:
+        tmp = output_dir / f".tmp-{os.getpid()}-results.jsonl"
+        tmp.write_text("".join(dumps(r.to_json()) + "\n" for r in results))
+        os.replace(tmp, output_dir / "results.jsonl")
+        for part in output_dir.glob("results.rank*.jsonl"):
+            part.unlink()
+    write_poses(output_dir / "poses.txt", {r.name: r.pose_w2c for r in results if r.success})
+    write_json(output_dir / "results.json", [r.to_json() for r in results])
+    summary = summarize_results(results, thresholds, scene_units)
+    write_json(output_dir / "summary.json", summary)
+    return summary
+
+
+def describe_run(settings: dict, config: Path, checkpoint: Path, step: int, landmarks: Path, queries: dict) -> dict:
+    """run.json's content: what a resumed run must match."""
+    from .. import __version__
+
+    return {"version": __version__, "settings": settings,
+            "map": {"config": str(Path(config).resolve()), "checkpoint": str(Path(checkpoint).resolve()), "step": step},
+            "landmarks": {"path": str(Path(landmarks).resolve()), "sha256": sha256(landmarks)}, "queries": queries}
+
+
+def results_of(path: Path) -> List[QueryResult]:
+    """The results of a results.json."""
+    try:
+        return [QueryResult.from_json(d) for d in json.loads(Path(path).read_text())]
+    except (OSError, json.JSONDecodeError, KeyError, TypeError, UnicodeDecodeError) as e:
+        raise UserError(f"{path}: not a results file ({type(e).__name__})") from None
