@@ -246,7 +246,8 @@ class Demo:
     output_dir: Path = Path("outputs/demo")
     """Folder for the scene, the run and the localization outputs."""
     steps: Optional[int] = None
-    """Training iterations (default: 3000 on a GPU, 400 with the CPU rasterizer)."""
+    """Training iterations (default: 3000 on a GPU, 800 with the CPU rasterizer: refinement is as good as
+    the map, and at 400 CPU steps the map is too blurry for direct alignment to pay)."""
     device: Optional[str] = None
     """Torch device (default: cuda when available, else cpu)."""
 
@@ -258,7 +259,7 @@ class Demo:
         from ..training import make_config, train
 
         device = self.device or ("cuda" if torch.cuda.is_available() else "cpu")
-        steps = self.steps or (3000 if device.startswith("cuda") else 400)
+        steps = self.steps or (3000 if device.startswith("cuda") else 800)
         t0 = time.perf_counter()
         CONSOLE.rule("1/4 synthetic scene")
         scene_dir = write_scene(generate(SyntheticConfig()), self.output_dir / "scene")
