@@ -63,10 +63,9 @@ class QueryResult:
             T = getattr(self, key)
             if T is not None:
                 out[key] = np.asarray(T).tolist()
-        if self.error is not None:
-            out["error"] = list(self.error)
-        if self.error_coarse is not None:
-            out["error_coarse"] = list(self.error_coarse)
+        for key, err in (("error", self.error), ("error_coarse", self.error_coarse)):
+            if err is not None:
+                out[key] = list(err)
         out.update(stages=self.stages, timing_s=self.timing_s)
         return out
 

@@ -6,7 +6,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..common.results import QueryResult
+from ..common.results import FAILURE_KINDS, QueryResult
 
 # (translation, rotation in degrees) thresholds; translation in the dataset's units.
 THRESHOLDS: Dict[str, List[Tuple[float, float]]] = {
@@ -50,7 +50,7 @@ def summary_header(thresholds: str, scene_units: bool) -> dict:
     return {"units": {"translation": "scene units" if scene_units else "cm", "rotation": "deg"},
             "thresholds": {"set": thresholds, "pairs": [{"translation": t * scale, "rotation": r}
                                                         for t, r in THRESHOLDS[thresholds]]},
-            "null": NULL}
+            "null": NULL, "failure_kinds": FAILURE_KINDS}
 
 
 def summarize_results(results: List[QueryResult], thresholds: str, scene_units: bool) -> dict:

@@ -93,12 +93,17 @@ def _usable(rgb: Tensor, depth: Tensor, alpha: Tensor, lvl: int, cfg: AlignConfi
     return xs, ys, z[ok], c[:, ok].T, ((xs // side + ys // side) % 2) == 0
 
 
-def _level(rgb: Tensor, depth: Tensor, alpha: Tensor, query: Tensor, K: Tensor, lvl: int, cfg: AlignConfig) -> _Level:
+def query_pyramid(query: Tensor, levels: int) -> List[Tensor]:
+    """[3,H,W] query -> per pyramid level its colours and gradients [9,h,w] (see `_with_gradients`)."""
+    return [_with_gradients(_pool(query, lvl)) for lvl in range(levels)]
+
+
+def _level(rgb: Tensor, depth: Tensor, alpha: Tensor, pyramid: List[Tensor], K: Tensor, lvl: int, cfg: AlignConfig) -> _Level:
     xs, ys, z, colours, fit = _usable(rgb, depth, alpha, lvl, cfg)
     Kl = scale_intrinsics(K, 0.5**lvl, 0.5**lvl)
     uv1 = torch.stack([xs + 0.5, ys + 0.5, torch.ones_like(z)], -1)
     points = (uv1 @ torch.linalg.inv(Kl).T) * z[:, None]
-    return _Level(points, colours, fit, _with_gradients(_pool(query, lvl)), Kl, 2.0**lvl)
+    return _Level(points, colours, fit, pyramid[lvl], Kl, 2.0**lvl)
 
 
 def _rodrigues(w: Tensor) -> Tensor:
@@ -263,12 +268,12 @@ def compare(costs: Sequence[Tensor], min_pixels: int) -> List[float]:
     return [float(c[common].mean()) for c in costs]
 
 
-def solve(rgb: Tensor, depth: Tensor, alpha: Tensor, query: Tensor, K: Tensor, cfg: AlignConfig) -> Tuple[Tensor, dict]:
-    """The pose correction [4,4] (render camera -> query camera) that best warps a render into the query,
-    coarse to fine; stats: per level the pixels, iterations and cost; the mean pixel motion."""
+def solve(rgb: Tensor, depth: Tensor, alpha: Tensor, pyramid: List[Tensor], K: Tensor, cfg: AlignConfig) -> Tuple[Tensor, dict]:
+    """The pose correction [4,4] (render camera -> query camera) that best warps a render into the query
+    (given as its `query_pyramid`), coarse to fine; stats: per level the pixels, iterations and cost; the mean pixel motion."""
     p, levels = _Params(rgb.device), []
     for lvl in reversed(range(cfg.levels)):
-        lv = _level(rgb, depth, alpha, query, K, lvl, cfg)
+        lv = _level(rgb, depth, alpha, pyramid, K, lvl, cfg)
         if not levels:  # brightness starts from a least-squares fit at the coarsest level
             q = _sample(lv.query[:3], _project(lv, p, lv.fit)[1])
             p.gain, p.bias = _fit_brightness(q, lv.colours[lv.fit])
@@ -295,6 +300,7 @@ def align(render: Render, query: Tensor, K: Tensor, starts: Sequence[Tensor], cf
         levels and pixel motion, the validation cost of the render at its result and whether the round
         was kept; why the stage stopped.
     """
+    pyramid = query_pyramid(query, cfg.levels)  # the same for every round
     renders = [render(v) for v in starts]
     held = [held_out(*r, query, cfg) for r in renders]
     if len(held[0][0]) < cfg.min_pixels:
@@ -307,7 +313,7 @@ def align(render: Render, query: Tensor, K: Tensor, starts: Sequence[Tensor], cf
     view, current, (rgb, depth, alpha) = starts[best], maps[best], renders[best]
     stats: dict = {"start_costs": costs, "start": best, "rounds": [], "stopped": "round limit"}
     for _ in range(cfg.rounds):
-        step, s = solve(rgb, depth, alpha, query, K, cfg)
+        step, s = solve(rgb, depth, alpha, pyramid, K, cfg)
         new_view = step @ view
         rgb2, depth2, alpha2 = render(new_view)
         new_map = cost_map(held_out(rgb2, depth2, alpha2, query, cfg), shape, k)
