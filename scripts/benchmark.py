@@ -29,7 +29,7 @@ from ulfloc_ns.dataparsers.cambridge import CambridgeDataParserConfig
 from ulfloc_ns.dataparsers.posed_colmap import PosedColmapDataParserConfig
 from ulfloc_ns.dataparsers.rgbd_scenes import SevenScenesDataParserConfig, TwelveScenesDataParserConfig
 
-Stage = Literal["train", "landmarks", "localize", "consistency", "peer"]
+Stage = Literal["train", "landmarks", "localize", "consistency", "peer", "throughput", "train-speed"]
 Parser = Union[  # tyro subcommands, named as in ns-train
     Annotated[PosedColmapDataParserConfig, tyro.conf.subcommand("posed-colmap-data")],
     Annotated[SevenScenesDataParserConfig, tyro.conf.subcommand("sevenscenes-data")],
@@ -61,6 +61,14 @@ class Benchmark:
     scene_units: bool = False
     """Translations in scene units (datasets without metric scale) instead of cm."""
     num_landmarks: int = 20000
+    throughput_queries: int = 64
+    """throughput stage: the query split repeated to this many queries."""
+    throughput_rounds: Tuple[int, ...] = (0, 1, 3)
+    """throughput stage: render-and-match rounds to measure (direct alignment as ns-localize's default)."""
+    throughput_workers: Tuple[int, ...] = (1, 4, 16)
+    """throughput stage: queries in flight (ns-localize --workers); 1 is the serial loop."""
+    speed_steps: int = 3000
+    """train-speed stage: iterations of stock splatfacto and of ulfloc, trained one after the other."""
     cache_dir: Optional[Path] = None
     device: str = field(default_factory=lambda: "cuda" if torch.cuda.is_available() else "cpu")
 
@@ -71,6 +79,7 @@ class GpuMemory:
     def __init__(self, device: str):
         self.cuda = device.startswith("cuda")
         self.peak_smi: Optional[int] = None
+        self.busy: List[float] = []  # nvidia-smi's utilization.gpu samples: the fraction of time a kernel ran
 
     def __enter__(self) -> "GpuMemory":
         if not self.cuda:
@@ -78,8 +87,8 @@ class GpuMemory:
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
         try:
-            self.proc = subprocess.Popen(["nvidia-smi", "--query-gpu=memory.used", "--format=csv,noheader,nounits",
-                                          "-lms", "200"], stdout=subprocess.PIPE, text=True)
+            self.proc = subprocess.Popen(["nvidia-smi", "--query-gpu=memory.used,utilization.gpu",
+                                          "--format=csv,noheader,nounits", "-lms", "200"], stdout=subprocess.PIPE, text=True)
             self.thread = threading.Thread(target=self._read, daemon=True)
             self.thread.start()
         except FileNotFoundError:
@@ -88,8 +97,10 @@ class GpuMemory:
 
     def _read(self) -> None:
         for line in self.proc.stdout:
-            if line.strip().isdigit():
-                self.peak_smi = max(self.peak_smi or 0, int(line))
+            fields = [f.strip() for f in line.split(",")]
+            if len(fields) == 2 and all(f.isdigit() for f in fields):
+                self.peak_smi = max(self.peak_smi or 0, int(fields[0]))
+                self.busy.append(int(fields[1]) / 100)
 
     def __exit__(self, *exc) -> None:
         if self.cuda:
@@ -101,7 +112,8 @@ class GpuMemory:
     def report(self) -> Dict[str, Optional[float]]:
         if not self.cuda:
             return {}
-        return {"peak_allocated_mib": torch.cuda.max_memory_allocated() / 2**20, "peak_nvidia_smi_mib": self.peak_smi}
+        return {"peak_allocated_mib": torch.cuda.max_memory_allocated() / 2**20, "peak_nvidia_smi_mib": self.peak_smi,
+                "gpu_busy_fraction": sum(self.busy) / len(self.busy) if self.busy else None}
 
 
 def timed(device: str, fn: Callable[[], dict]) -> dict:
@@ -140,6 +152,7 @@ class Results:
 
 def stage_train(b: Benchmark, res: Results) -> None:
     from ulfloc_ns.evaluation.render_metrics import split_psnr
+    from ulfloc_ns.loading import TrainedMap
     from ulfloc_ns.training import make_config, setup_trainer
 
     cfg = make_config(b.dataparser, b.out / "runs", max_steps=b.steps, device=b.device)
@@ -148,15 +161,14 @@ def stage_train(b: Benchmark, res: Results) -> None:
         trainer = setup_trainer(cfg)
         t0 = time.perf_counter()
         trainer.train()
-        return {"train_loop_seconds": time.perf_counter() - t0, "pipeline": trainer.pipeline}
+        return {"train_loop_seconds": time.perf_counter() - t0, "map": TrainedMap.from_pipeline(cfg, trainer.pipeline)}
 
     out = timed(b.device, run)
-    pipeline = out.pop("pipeline")
+    tm = out.pop("map")
     out.update(config=str(cfg.get_base_dir() / "config.yml"), steps=b.steps,
                ms_per_iteration=1000 * out["train_loop_seconds"] / b.steps,
-               gaussians=int(pipeline.model.num_points), psnr_test=split_psnr(pipeline, "test"),
-               psnr_train=split_psnr(pipeline, "train"))
-    del pipeline
+               gaussians=int(tm.model.num_points), psnr_test=split_psnr(tm, "test"), psnr_train=split_psnr(tm, "train"))
+    del tm
     if b.device.startswith("cuda"):
         torch.cuda.empty_cache()
     res.put(out, "train")
@@ -215,6 +227,70 @@ def stage_localize(b: Benchmark, res: Results, tm) -> None:
         summary["queries_per_second"] = len(queries) / summary["seconds"]
         summary.update(landmarks=lm_name, refine_iters=iters, lgcv=use_lgcv, align_rounds=align_rounds)
         res.put(summary, "localize", name)
+
+
+def stage_throughput(b: Benchmark, res: Results, tm) -> None:
+    """Queries per second of the pipelined loop (`localized`) by render-and-match rounds and workers, on
+    the query split repeated to `throughput_queries`, with peak GPU memory, the GPU's busy fraction and
+    the largest pose difference from the serial loop's."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from ulfloc_ns.localization.localizer import LocalizeConfig, Localizer
+    from ulfloc_ns.localization.queries import split_queries
+    from ulfloc_ns.localization.run import localized
+
+    base = split_queries(tm.split_outputs("test"))
+    queries = [replace(base[i % len(base)], index=i) for i in range(b.throughput_queries)]
+    for rounds in b.throughput_rounds:
+        # The serial loop (nothing read ahead) first: the reference for speed and poses.
+        runs = [(f"rounds{rounds}-serial", 1, 0)] + [(f"rounds{rounds}-workers{w}", w, 2) for w in b.throughput_workers]
+        if all(res.get("throughput", k) is not None for k, _, _ in runs):
+            continue
+        cfg = LocalizeConfig()
+        cfg.refine.iters = rounds
+        loc = Localizer.from_map(tm, b.out / "landmarks" / "kc-gwff.pt", cfg)
+        loc.localize(queries[0])  # warm-up
+        serial = None
+        for key, workers, read_ahead in runs:
+            out = timed(b.device, lambda: {"results": list(localized(loc, queries, workers, read_ahead))})
+            poses = [r.pose_w2c for r in out.pop("results")]
+            serial = serial if serial is not None else poses
+            diff = [float(np.abs(p - q).max() / max(1.0, np.abs(q).max())) for p, q in zip(poses, serial)
+                    if p is not None and q is not None]
+            res.put({**out, "queries": len(queries), "queries_per_second": len(queries) / out["seconds"],
+                     "localized": sum(p is not None for p in poses),
+                     "same_successes": [p is None for p in poses] == [q is None for q in serial],
+                     "max_relative_pose_difference": max(diff, default=0.0)}, "throughput", key)
+
+
+def stage_train_speed(b: Benchmark, res: Results) -> None:
+    """Stock `splatfacto` and `ulfloc` trained for `speed_steps` on the same scene in the same process:
+    ms per iteration and Gaussians. splatfacto's LPIPS (built in its constructor, AlexNet weights from
+    the network) is replaced by a stub: it only runs in evaluation, which is off."""
+    import torchmetrics.image.lpip as lpip
+    from nerfstudio.configs.method_configs import method_configs
+
+    from ulfloc_ns.model import _NoLPIPS
+    from ulfloc_ns.training import make_config, setup_trainer
+
+    lpip.LearnedPerceptualImagePatchSimilarity = lambda **_: _NoLPIPS()
+    for method in ("splatfacto", "ulfloc"):
+        if res.get("train_speed", method) is not None:
+            continue
+        cfg = make_config(b.dataparser, b.out / "speed", max_steps=b.speed_steps, device=b.device,
+                          experiment_name=f"speed-{method}", base=method_configs[method] if method == "splatfacto" else None)
+
+        def run() -> dict:
+            trainer = setup_trainer(cfg)
+            t0 = time.perf_counter()
+            trainer.train()
+            return {"loop_seconds": time.perf_counter() - t0, "gaussians": int(trainer.pipeline.model.num_points)}
+
+        out = timed(b.device, run)
+        out.update(steps=b.speed_steps, ms_per_iteration=1000 * out["loop_seconds"] / b.speed_steps)
+        res.put(out, "train_speed", method)
 
 
 def stage_consistency(b: Benchmark, res: Results, tm) -> None:
@@ -293,6 +369,18 @@ def markdown(res: Results, b: Benchmark) -> str:
                   "|---|---|---|---|---|---|---|---|---|---|---|"]
         lines += ["| " + " | ".join(r) + " |" for r in rows]
         lines.append("")
+    if "throughput" in d:
+        lines += ["| render-and-match rounds, workers | queries | queries/s | GPU busy | peak alloc MiB | "
+                  "max pose difference vs serial |", "|---|---|---|---|---|---|"]
+        lines += [f"| {k} | {v['queries']} | {v['queries_per_second']:.2f} | {_fmt(v.get('gpu_busy_fraction'), '.2f')} | "
+                  f"{_fmt(v.get('peak_allocated_mib'), '.0f')} | {v['max_relative_pose_difference']:.2g} |"
+                  for k, v in d["throughput"].items()]
+        lines.append("")
+    if "train_speed" in d:
+        lines += ["| method | iterations | ms/iteration | Gaussians |", "|---|---|---|---|"]
+        lines += [f"| {k} | {v['steps']} | {v['ms_per_iteration']:.1f} | {v['gaussians']:,} |"
+                  for k, v in d["train_speed"].items()]
+        lines.append("")
     if "consistency" in d:
         c = d["consistency"]
         lines.append(f"Feature consistency D(g) (median, lower is better): GWFF {c['gwff']['median']:.4f}, "
@@ -313,7 +401,9 @@ def main(b: Benchmark) -> None:
     res.put(torch.cuda.get_device_name() if b.device.startswith("cuda") else "cpu", "device")
     if "train" in b.stages and res.get("train") is None:
         stage_train(b, res)
-    needs_map = {"landmarks", "localize", "consistency"} & set(b.stages)
+    if "train-speed" in b.stages:
+        stage_train_speed(b, res)
+    needs_map = {"landmarks", "localize", "consistency", "throughput"} & set(b.stages)
     if needs_map:
         from ulfloc_ns.loading import load_map
 
@@ -321,7 +411,7 @@ def main(b: Benchmark) -> None:
             raise SystemExit(f"{b.out / 'bench.json'}: no trained map yet (run the train stage first)")
         tm = load_map(Path(res.get("train", "config")), b.device)
         for stage, fn in (("landmarks", stage_landmarks), ("localize", stage_localize),
-                          ("consistency", stage_consistency)):
+                          ("consistency", stage_consistency), ("throughput", stage_throughput)):
             if stage in b.stages:
                 fn(b, res, tm)
     if "peer" in b.stages:

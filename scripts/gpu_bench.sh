@@ -4,7 +4,9 @@
 # 1. `ns-localize demo` on the GPU (3,000 steps): the whole pipeline's CUDA paths in about a minute,
 #    before the long runs need them; 2. scripts/benchmark.py on fox (x2: .data/fox2) and on the real
 #    7-Scenes redkitchen subset (.data/redkitchen, from scripts/slim_7scenes.py), the method (ns-localize
-#    defaults) and the paper's pipeline first; 3. the other variants on both maps; 4. landmark building on
+#    defaults) and the paper's pipeline first, with, on fox, queries/s of the pipelined loop (0/1/3
+#    render-and-match rounds x 1/4/16 workers) and stock splatfacto's training speed beside ulfloc's
+#    (3,000 iterations each); 3. the other variants on both maps; 4. landmark building on
 #    1M ground-truth Gaussians x 100 views at 640x480 (scripts/benchmark_landmarks.py); 5. two Strecha
 #    scenes (x2, every-4th split) when they were carried. The pycolmap peers run on the CPU machine
 #    (`--stages peer`, same data and splits). Every step resumes from what .bench already holds;
@@ -22,6 +24,10 @@ KITCHEN=(--out .bench/redkitchen --steps "${KITCHEN_STEPS:-15000}" sevenscenes-d
          --seed-stride 1 --cache-dir .bench/cache-redkitchen)
 python3 scripts/benchmark.py --variants ulfloc paper "${STAGES[@]}" "${FOX[@]}"
 stamp fox
+python3 scripts/benchmark.py --stages throughput "${FOX[@]}"
+stamp fox_throughput
+python3 scripts/benchmark.py --stages train-speed "${FOX[@]}"
+stamp train_speed
 python3 scripts/benchmark.py --variants ulfloc paper "${STAGES[@]}" "${KITCHEN[@]}"
 stamp redkitchen
 python3 scripts/benchmark.py --stages landmarks localize consistency "${FOX[@]}"

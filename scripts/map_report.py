@@ -21,8 +21,8 @@ def main(config: Positional[Path], out: Path = Path("map.json")) -> None:
         "config": str(config),
         "step": m.step,
         "gaussians": m.model.num_points,
-        "psnr_test": split_psnr(m.pipeline, "test"),
-        "psnr_train": split_psnr(m.pipeline, "train"),
+        "psnr_test": split_psnr(m, "test"),
+        "psnr_train": split_psnr(m, "train"),
     }
     out.write_text(json.dumps(report, indent=2))
     print(json.dumps(report, indent=2))

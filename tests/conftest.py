@@ -46,11 +46,12 @@ def trained(synthetic_root, tmp_path_factory):
     from ulfloc_ns.dataparsers.posed_colmap import PosedColmapDataParserConfig
     from ulfloc_ns.training import make_config, setup_trainer
     from ulfloc_ns.evaluation.render_metrics import split_psnr
+    from ulfloc_ns.loading import TrainedMap
 
     out = tmp_path_factory.mktemp("runs")
     cfg = make_config(PosedColmapDataParserConfig(data=synthetic_root, cache_dir=out / "cache"), out, max_steps=500, device="cpu")
     trainer = setup_trainer(cfg)
-    before = split_psnr(trainer.pipeline, "test")
+    before = split_psnr(TrainedMap.from_pipeline(cfg, trainer.pipeline), "test")
     trainer.train()
     return trainer, cfg.get_base_dir() / "config.yml", before
 

@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from ulfloc_ns.evaluation.render_metrics import split_psnr
-from ulfloc_ns.loading import load_map
+from ulfloc_ns.loading import TrainedMap, load_map
 
 
 def test_training_improves_and_writes_run(trained):
@@ -16,7 +16,7 @@ def test_training_improves_and_writes_run(trained):
     assert (run / "dataparser_transforms.json").is_file()
     assert json.loads((run / "dataparser_transforms.json").read_text())["scale"] > 0
     assert list((run / "nerfstudio_models").glob("step-*.ckpt"))
-    psnr_after = split_psnr(trainer.pipeline, "test")
+    psnr_after = split_psnr(TrainedMap.from_pipeline(trainer.config, trainer.pipeline), "test")
     assert torch.isfinite(trainer.pipeline.model.means).all()
     # Measured 15.8 -> 22.9 dB: 500 steps of 30,000 Gaussians do not reach the scene's 4.5-cm disc
     # pattern and 3-cm dots, but they do fit its colours and walls.

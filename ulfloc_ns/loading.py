@@ -1,54 +1,75 @@
 """Load a trained `ulfloc` run from its config.yml, independent of the working directory.
 
-nerfstudio's `eval_setup` resolves the checkpoint folder against the working directory and, on
-torch >= 2.6, cannot unpickle its own checkpoints (numpy scalars in scheduler state). This loader
-finds `nerfstudio_models/` beside config.yml and loads with `weights_only=False` (our own files).
-Every problem with the run's files is a `UserError` naming the file.
+nerfstudio's `eval_setup` resolves the checkpoint folder against the working directory and builds the
+whole pipeline, whose datamanager parses the dataset. This loader finds `nerfstudio_models/` beside
+config.yml and builds the model alone; the dataset is read only when a split is asked for, so a run
+folder can be moved to another machine and localize photos there. Every problem with the run's files
+is a `UserError` naming the file.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Dict, Literal, Optional, Tuple
 
 import numpy as np
 import torch
 import yaml
-from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
+from nerfstudio.data.dataparsers.base_dataparser import DataParser, DataparserOutputs
+from nerfstudio.data.scene_box import SceneBox
 from nerfstudio.engine.trainer import TrainerConfig
 from nerfstudio.pipelines.base_pipeline import VanillaPipeline
 
 from .common.errors import UserError
 from .common.geometry import SimilarityTransform
+from .dataparsers.base import UlflocDataParserConfig
+from .landmarks.io import Landmarks
 from .model import UlflocModel
 
 
 @dataclass
 class TrainedMap:
-    config: TrainerConfig
-    pipeline: VanillaPipeline
-    step: int
-    checkpoint: Path
+    """A trained run: its model (on its device), the dataset -> model frame, and the dataset's splits,
+    parsed only when asked for. Localizing photos of one's own needs the run folder alone (config.yml,
+    the checkpoint, dataparser_transforms.json, landmarks.pt); landmarks, the query split and
+    evaluation read the dataset."""
 
-    @property
-    def model(self) -> UlflocModel:
-        return self.pipeline.model  # type: ignore[return-value]
+    config: TrainerConfig
+    model: UlflocModel
+    step: int
+    checkpoint: Optional[Path]
+    frame: Optional[SimilarityTransform]
+    """The dataset -> model transform of this run's dataparser normalisation."""
+    frame_file: Optional[Path] = None
+    """dataparser_transforms.json, which the dataset's normalisation is checked against when it is read."""
+    _outputs: Dict[str, DataparserOutputs] = field(default_factory=dict)
+    _dataparser: Optional[DataParser] = None
+
+    @classmethod
+    def from_pipeline(cls, config: TrainerConfig, pipeline: VanillaPipeline, step: int = 0,
+                      checkpoint: Optional[Path] = None) -> "TrainedMap":
+        """A map still in a training process's memory."""
+        outputs = pipeline.datamanager.train_dataparser_outputs
+        frame = SimilarityTransform(outputs.dataparser_transform, outputs.dataparser_scale)
+        return cls(config, pipeline.model, step, checkpoint, frame, None, {"train": outputs},
+                   pipeline.datamanager.dataparser)
 
     @property
     def train_outputs(self) -> DataparserOutputs:
-        return self.pipeline.datamanager.train_dataparser_outputs
-
-    @property
-    def frame(self) -> SimilarityTransform:
-        """The dataset -> model transform of this run's dataparser normalisation."""
-        return SimilarityTransform(self.train_outputs.dataparser_transform, self.train_outputs.dataparser_scale)
+        return self.split_outputs("train")
 
     def split_outputs(self, split: Literal["train", "test"]) -> DataparserOutputs:
-        if split == "train":
-            return self.train_outputs
-        return self.pipeline.datamanager.dataparser.get_dataparser_outputs(split="test")
+        """A split of the dataset the map was trained on (parsed once; refused if its frame changed)."""
+        if split not in self._outputs:
+            if self._dataparser is None:
+                self._dataparser = self.config.pipeline.datamanager.dataparser.setup()
+            outputs = self._dataparser.get_dataparser_outputs(split=split)
+            if self.frame_file is not None:
+                _check_frame(self.frame_file, outputs)
+            self._outputs[split] = outputs
+        return self._outputs[split]
 
 
 def read_config(config_path: Path, data: Optional[Path] = None) -> TrainerConfig:
@@ -63,6 +84,9 @@ def read_config(config_path: Path, data: Optional[Path] = None) -> TrainerConfig
         raise UserError(f"{config_path}: not a nerfstudio config ({type(e).__name__}: {e})") from None
     if not isinstance(config, TrainerConfig):
         raise UserError(f"{config_path}: not a nerfstudio run config")
+    if not isinstance(config.pipeline.datamanager.dataparser, UlflocDataParserConfig):
+        raise UserError(f"{config_path}: trained with {type(config.pipeline.datamanager.dataparser).__name__}, which keeps "
+                        "neither image names nor the dataset's frame; train again with one of ulfloc's dataparsers")
     if data is not None:
         config.pipeline.datamanager.data = data
         config.pipeline.datamanager.dataparser.data = data
@@ -78,22 +102,40 @@ def load_dataparser(config_path: Path, data: Optional[Path] = None):
 def _check_frame(path: Path, outputs: DataparserOutputs) -> None:
     """The dataparser's normalisation must be the one the map was trained in (dataparser_transforms.json):
     otherwise the training data changed and every pose would come out in the wrong frame."""
-    if not path.is_file():
-        return
-    saved = json.loads(path.read_text())
-    T, s = np.array(saved["transform"]), float(saved["scale"])
-    if not (np.allclose(T, outputs.dataparser_transform.numpy(), atol=1e-5) and abs(s - outputs.dataparser_scale) <= 1e-6 * s):
+    T, s = _read_frame(path)
+    if not (np.allclose(T.numpy(), outputs.dataparser_transform.numpy(), atol=1e-5)
+            and abs(s - outputs.dataparser_scale) <= 1e-6 * s):
         raise UserError(f"{path}: the dataset's training poses are not the ones this map was trained on (their "
                         "normalisation differs); pass --data with the original dataset, or train again")
 
 
+def _read_frame(path: Path) -> Tuple[torch.Tensor, float]:
+    """(transform [3,4], scale) of a run's dataparser_transforms.json."""
+    try:
+        saved = json.loads(path.read_text())
+        T = torch.tensor(saved["transform"], dtype=torch.float32)
+        if T.shape != (3, 4):
+            raise ValueError(f"transform of shape {tuple(T.shape)}")
+        return T, float(saved["scale"])
+    except (OSError, ValueError, KeyError, TypeError, RuntimeError) as e:
+        raise UserError(f"{path}: not a dataparser transform file ({type(e).__name__}: {e})") from None
+
+
+def _model_state(state: dict) -> dict:
+    """The model's entries of a pipeline state dict (nerfstudio's `_model.` prefix, DDP's `module.`)."""
+    model = {k[len("_model."):]: v for k, v in state.items() if k.startswith("_model.")}
+    if model and all(k.startswith("module.") for k in model):
+        model = {k[len("module."):]: v for k, v in model.items()}
+    return model
+
+
 def load_map(config_path: Path, device: Optional[str] = None, data: Optional[Path] = None) -> TrainedMap:
-    """Builds the pipeline of a finished run and loads its newest checkpoint.
+    """The model of a finished run with its newest checkpoint, built without reading the dataset.
 
     Args:
         config_path: the run's config.yml.
         device: torch device (default: cuda when available).
-        data: dataset folder, when it moved since training.
+        data: dataset folder, when it moved since training (read only when a split is asked for).
     """
     config_path = Path(config_path)
     config = read_config(config_path, data)
@@ -101,13 +143,38 @@ def load_map(config_path: Path, device: Optional[str] = None, data: Optional[Pat
     if not ckpts:
         raise UserError(f"{config_path.parent / 'nerfstudio_models'}: no checkpoint (step-*.ckpt)")
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
-    config.load_dir = ckpts[-1].parent
-    pipeline = config.pipeline.setup(device=device, test_mode="inference")
-    _check_frame(config_path.parent / "dataparser_transforms.json", pipeline.datamanager.train_dataparser_outputs)
     try:
         state = torch.load(ckpts[-1], map_location="cpu", weights_only=False)
-        pipeline.load_pipeline(state["pipeline"], state["step"])
+        weights, step = _model_state(state["pipeline"]), int(state["step"])
+        if "gauss_params.means" not in weights:
+            raise KeyError("no Gaussians")
     except Exception as e:  # a truncated or foreign file: torch and pickle raise many types
         raise UserError(f"{ckpts[-1]}: cannot read the checkpoint ({type(e).__name__}: {e})") from None
-    pipeline.eval()
-    return TrainedMap(config, pipeline, int(state["step"]), ckpts[-1])
+    # The model is built with a few placeholder Gaussians (no seed points, no kNN over a million means);
+    # loading the weights resizes them. A camera optimizer's table says how many training views there were.
+    cam = weights.get("camera_optimizer.pose_adjustment")
+    model_config = replace(config.pipeline.model, random_init=True, num_random=16)
+    model = model_config.setup(scene_box=SceneBox(aabb=torch.tensor([[-1.0, -1, -1], [1, 1, 1]])),
+                               num_train_data=len(cam) if cam is not None else 1, metadata={}, device=device,
+                               grad_scaler=None, seed_points=None)
+    model.to(device)
+    model.update_to_step(step)
+    try:
+        model.load_state_dict(weights, strict=True)
+    except RuntimeError as e:
+        raise UserError(f"{ckpts[-1]}: the checkpoint does not fit the run's model ({e})") from None
+    model.eval()
+    frame_file = config_path.parent / "dataparser_transforms.json"
+    if frame_file.is_file():
+        return TrainedMap(config, model, step, ckpts[-1], SimilarityTransform(*_read_frame(frame_file)), frame_file)
+    tm = TrainedMap(config, model, step, ckpts[-1], None)  # no transform file in the run: the dataset says
+    outputs = tm.train_outputs
+    tm.frame = SimilarityTransform(outputs.dataparser_transform, outputs.dataparser_scale)
+    return tm
+
+
+def load_landmarks(path: Path, tm: TrainedMap) -> Landmarks:
+    """A landmark file, refused unless it was built from this map in this frame."""
+    lm = Landmarks.load(path)
+    lm.check_map(tm.frame.points_to_dataset(tm.model.means.detach().double().cpu()), path)
+    return lm

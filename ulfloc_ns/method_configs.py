@@ -6,6 +6,8 @@ from an entry point is a circular import). The optimiser values are splatfacto's
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 from nerfstudio.configs.base_config import ViewerConfig
 from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanagerConfig
 from nerfstudio.engine.optimizers import AdamOptimizerConfig
@@ -14,17 +16,35 @@ from nerfstudio.engine.trainer import TrainerConfig
 from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
 from nerfstudio.plugins.types import MethodSpecification
 
+from .common.errors import UserError
+from .dataparsers.base import UlflocDataParserConfig
 from .dataparsers.posed_colmap import PosedColmapDataParserConfig
 from .model import UlflocModelConfig
+
+
+@dataclass
+class UlflocTrainerConfig(TrainerConfig):
+    """nerfstudio's trainer config; refuses other projects' dataparsers when `ns-train` builds it: they
+    name no images and keep no dataset frame, so no pose could be localized or scored in the map."""
+
+    def __post_init__(self) -> None:
+        parser = self.pipeline.datamanager.dataparser
+        if not isinstance(parser, UlflocDataParserConfig):
+            from nerfstudio.configs.dataparser_configs import all_dataparsers
+
+            name = next((k for k, v in all_dataparsers.items() if type(v) is type(parser)), type(parser).__name__)
+            raise UserError(f"{name}: ulfloc maps need image names and the dataset's own frame, which this parser "
+                            "does not keep; use posed-colmap-data (COLMAP models, ns-process-data's colmap/sparse/0), "
+                            "sevenscenes-data, twelvescenes-data or cambridge-data")
 
 
 def _adam(lr: float) -> dict:
     return {"optimizer": AdamOptimizerConfig(lr=lr, eps=1e-15), "scheduler": None}
 
 
-def ulfloc_trainer_config() -> TrainerConfig:
+def ulfloc_trainer_config() -> UlflocTrainerConfig:
     """30k iterations of 3DGS; the camera optimizer stays off because dataset poses are our frame."""
-    return TrainerConfig(
+    return UlflocTrainerConfig(
         method_name="ulfloc",
         steps_per_eval_image=100,
         steps_per_eval_batch=0,

@@ -209,5 +209,5 @@ class UlflocModel(SplatfactoModel):
         from .loading import TrainedMap
 
         ckpt = sorted(trainer.checkpoint_dir.glob("step-*.ckpt"))[-1]
-        tm = TrainedMap(trainer.config, trainer.pipeline, step, ckpt)
+        tm = TrainedMap.from_pipeline(trainer.config, trainer.pipeline, step, ckpt)
         build_landmarks(tm, LandmarkConfig(), str(self.device)).save(trainer.config.get_base_dir() / "landmarks.pt")

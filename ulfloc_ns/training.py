@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 from typing import Optional
 
@@ -18,15 +19,17 @@ def make_config(
     max_steps: int = 30000,
     device: Optional[str] = None,
     experiment_name: str = "ulfloc",
+    base: Optional[TrainerConfig] = None,
 ) -> TrainerConfig:
     """The `ulfloc` config for a headless run. On the CPU it trains at full resolution from the start
     (the small images CPU runs use need no coarse-to-fine schedule), without absgrad (CUDA-only), and,
     since CPU runs are short, with the means' learning rate of the first `max_steps` of the 30k
     schedule instead of one that decays 100x over the short run: on the demo's 400-step map the
     Gaussians then move to where the views agree (the photometric optimum from the true pose went from
-    0.25 to 0.12 deg, refined poses from 0.33 to 0.24 deg)."""
+    0.25 to 0.12 deg, refined poses from 0.33 to 0.24 deg). `base` replaces the ulfloc method's config
+    (benchmarks train stock splatfacto the same way)."""
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
-    cfg = ulfloc_trainer_config()
+    cfg = copy.deepcopy(base) if base is not None else ulfloc_trainer_config()
     cfg.experiment_name = experiment_name
     cfg.output_dir = Path(output_dir)
     cfg.max_num_iterations = max_steps

@@ -132,3 +132,38 @@ def test_sevenscenes_frame_list_layout(seven, synthetic_scene, tmp_path):
     (d / "splits" / "test.txt").write_text("seq-01/frame-000009.color.jpg\n")
     with pytest.raises(DatasetError, match=r"test.txt:1: 'seq-01/frame-000009.color.jpg' has no pose file"):
         outputs(SevenScenesDataParserConfig(data=d))
+
+
+def _stairs_sample():
+    """The real 7-Scenes stairs sample (../shared/data/7scenes/stairs-sample; licensed, never copied into
+    the project): ULFLOC_STAIRS_SAMPLE, else beside the checkout or the workplace's shared folder."""
+    import os
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parents[2]
+    for p in (os.environ.get("ULFLOC_STAIRS_SAMPLE"), here.parent / "shared/data/7scenes/stairs-sample",
+              "/work/shared/data/7scenes/stairs-sample"):
+        if p and (Path(p) / "TrainSplit.txt").is_file():
+            return Path(p)
+    pytest.skip("the 7-Scenes stairs sample is not on this machine (set ULFLOC_STAIRS_SAMPLE)")
+
+
+def test_sevenscenes_real_stairs_sample(tmp_path):
+    """Real 7-Scenes files in the original four-sequence layout: CRLF split files, tab-separated CRLF poses,
+    .color.jpg frames, depth with both 0 and 65535 invalid."""
+    data = _stairs_sample()
+    train, test = outputs(SevenScenesDataParserConfig(data=data, seed_stride=1, cache_dir=tmp_path / "c"))
+    assert test.metadata["names"] == [f"seq-0{s}/frame-00000{k}.color.jpg" for s in (1, 4) for k in range(3)]
+    assert len(train.image_filenames) == 6 and {n[:6] for n in train.metadata["names"]} == {"seq-02", "seq-03"}
+    K = test.cameras.get_intrinsics_matrices()[0]
+    assert torch.allclose(K, torch.tensor([[525.0, 0, 320], [0, 525, 240], [0, 0, 1]]))
+    for out in (train, test):
+        back = out.transform_poses_to_original_space(out.cameras.camera_to_worlds, "opencv").double()
+        for name, c2w in zip(out.metadata["names"], back):
+            gt = np.loadtxt(data / name.replace(".color.jpg", ".pose.txt"))
+            assert np.abs(c2w.numpy() - gt[:3]).max() < 1e-4, name
+    # Seeds from the valid depth only (801-3975 mm in this sample): none from 0 or 65535.
+    seeds = train.metadata["points3D_xyz"] / train.dataparser_scale
+    centres = train.cameras.camera_to_worlds[:, :3, 3] / train.dataparser_scale
+    reach = torch.cdist(seeds.double(), centres.double()).min(dim=1).values
+    assert len(seeds) > 1000 and float(reach.max()) < 3.975 * 1.25

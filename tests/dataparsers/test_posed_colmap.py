@@ -2,6 +2,8 @@
 
 import shutil
 
+import pycolmap
+
 import cv2
 import numpy as np
 import pytest
@@ -99,3 +101,17 @@ def test_image_files_are_checked_before_training(synthetic_root, tmp_path):
     images.write_text("\n".join(lines) + "\n")
     with pytest.raises(DatasetError, match=r"images.txt:3: image 'frame_0001.png' has a zero quaternion"):
         parse(bad, "train")
+
+
+def test_ns_process_data_layout_with_nerfstudio_interval_split(synthetic_root, synthetic_scene, tmp_path):
+    """`ns-process-data images` output: a binary model in colmap/sparse/0, transforms.json, no query list.
+    Every 8th image by name is a query."""
+    root = tmp_path / "processed"
+    shutil.copytree(synthetic_root / "images", root / "images")
+    (root / "colmap" / "sparse" / "0").mkdir(parents=True)
+    pycolmap.Reconstruction(synthetic_root / "sparse" / "0").write(root / "colmap" / "sparse" / "0")
+    (root / "transforms.json").write_text("{}")
+    test = parse(root, "test", cache_dir=tmp_path / "cache")
+    names = sorted(synthetic_scene.names)
+    assert test.metadata["names"] == names[::8]
+    assert len(parse(root, "train", cache_dir=tmp_path / "cache").image_filenames) == len(names) - len(names[::8])

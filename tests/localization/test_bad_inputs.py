@@ -11,10 +11,12 @@ import cv2
 import numpy as np
 import pytest
 import torch
+import yaml
 
 from ulfloc_ns.common.errors import UserError
 from ulfloc_ns.common.poses import write_poses
 from ulfloc_ns.landmarks.io import Landmarks
+from ulfloc_ns.loading import read_config
 from ulfloc_ns.scripts.localize import Evaluate, Localize, entrypoint
 from ulfloc_ns.synthetic import SyntheticConfig, generate
 
@@ -56,11 +58,18 @@ def folder(localized, synthetic_root, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def folder_run(localized, folder, tmp_path_factory):
+def folder_run_dir(localized, folder, tmp_path_factory):
+    """The output folder of the query folder, localized with the serial loop."""
     config, lm = localized[0], localized[1]
     out = tmp_path_factory.mktemp("folder_run")
-    return Localize(config, out, landmarks=lm, queries=str(folder[0]), intrinsics=folder[1], device="cpu",
-                    settings=settings_of(localized)).main()
+    Localize(config, out, landmarks=lm, queries=str(folder[0]), intrinsics=folder[1], device="cpu",
+             settings=settings_of(localized), workers=1, read_ahead=0).main()
+    return out
+
+
+@pytest.fixture(scope="module")
+def folder_run(folder_run_dir):
+    return json.loads((folder_run_dir / "summary.json").read_text())
 
 
 def test_good_queries_succeed_and_bad_ones_fail_with_their_reason(folder_run):
@@ -76,6 +85,39 @@ def test_good_queries_succeed_and_bad_ones_fail_with_their_reason(folder_run):
     # Noise and a photo of another room get no pose: the coarse support or the map's render refuses them.
     assert fails["noise.png"] and fails["foreign.png"]
     assert kinds["input"] == 9 and folder_run["num_localized"] == 3 and folder_run["num_queries"] == 14
+
+
+def test_a_run_folder_alone_localizes_photos(localized, folder, folder_run, tmp_path):
+    """The run folder copied to where the training images are not (another machine, say): photos are
+    localized as before; only what needs the dataset says so."""
+    config, lm = localized[0], localized[1]
+    run = tmp_path / "portable"
+    shutil.copytree(config.parent, run)
+    shutil.copy(lm, run / "landmarks.pt")
+    moved = read_config(run / "config.yml", Path("/elsewhere/scene"))  # as ns-train writes it, data elsewhere
+    (run / "config.yml").write_text(yaml.dump(moved))
+    out = tmp_path / "o"
+    summary = Localize(run / "config.yml", out, queries=str(folder[0]), intrinsics=folder[1], device="cpu",
+                       settings=settings_of(localized)).main()
+    assert summary["num_localized"] == folder_run["num_localized"] == 3
+    assert summary["failures"].keys() == folder_run["failures"].keys()
+    with pytest.raises(UserError, match="/elsewhere/scene: the data folder does not exist"):
+        Localize(run / "config.yml", tmp_path / "o2", device="cpu").main()
+
+
+def test_pipelined_loop_gives_the_serial_poses(localized, folder, folder_run_dir, tmp_path):
+    """Two queries at once and images read ahead (the threads share the map and the extractor): every
+    result is the serial run's."""
+    config, lm = localized[0], localized[1]
+    Localize(config, tmp_path / "o", landmarks=lm, queries=str(folder[0]), intrinsics=folder[1], device="cpu",
+             settings=settings_of(localized), workers=2, read_ahead=3).main()
+    serial = json.loads((folder_run_dir / "results.json").read_text())
+    piped = json.loads((tmp_path / "o" / "results.json").read_text())
+    assert [r["name"] for r in piped] == [r["name"] for r in serial]
+    for a, b in zip(piped, serial):
+        assert a["success"] == b["success"] and a["failure"] == b["failure"]
+        if a["success"]:
+            assert np.allclose(a["pose_w2c"], b["pose_w2c"], rtol=1e-6, atol=1e-9), a["name"]
 
 
 def test_query_folder_and_intrinsics_errors(localized, folder, tmp_path):
@@ -186,3 +228,12 @@ def test_dataparser_errors_under_ns_train_are_one_line(synthetic_root, tmp_path)
     err = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
     assert "list_test.txt:2: image 'frame_9999.png' is not in the COLMAP model" in err[-1]
+
+
+def test_ns_train_refuses_parsers_that_keep_no_frame(tmp_path):
+    """`ns-train ulfloc nerfstudio-data` would train a map whose poses nothing can localize or score."""
+    ns_train = Path(sys.executable).parent / "ns-train"
+    proc = subprocess.run([str(ns_train), "ulfloc", "--vis", "tensorboard", "nerfstudio-data", "--data", str(tmp_path)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+    assert "nerfstudio-data: ulfloc maps need image names" in " ".join(proc.stderr.replace("│", " ").split())

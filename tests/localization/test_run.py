@@ -81,3 +81,48 @@ def test_output_folder_problems_are_user_errors(tmp_path):
     with _append(tmp_path / "results.jsonl"):  # a second process on the same folder
         with pytest.raises(UserError, match="another process is writing"):
             run_queries(StubLocalizer(), queries(1), tmp_path, RUN)
+
+
+def test_pipelined_loop_keeps_order_results_and_bounded_memory(tmp_path):
+    """Three workers and two images read ahead: the results are the serial loop's, in query order, and
+    never more than workers + read_ahead images are in memory at once."""
+    import threading
+    import time
+
+    import cv2
+
+    from ulfloc_ns.localization.run import localized
+
+    rng = np.random.default_rng(0)
+    qs = []
+    for i in range(12):
+        cv2.imwrite(str(tmp_path / f"{i}.png"), rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))
+        qs.append(Query(f"q{i}", tmp_path / f"{i}.png", np.diag([50.0, 50, 1]) + np.array([[0, 0, 32], [0, 0, 24], [0, 0, 0]]),
+                        (64, 48), index=i))
+    lock, state = threading.Lock(), {"held": 0, "peak": 0}
+    original = Query._read
+
+    def counted(self):
+        out = original(self)
+        with lock:
+            state["held"] += 1
+            state["peak"] = max(state["peak"], state["held"])
+        return out
+
+    class Loader:
+        def localize(self, q):
+            img, _ = q.load()
+            time.sleep(0.02 * (len(q.name) % 3 + (int(q.name[1:]) % 4)))  # finish out of order
+            with lock:
+                state["held"] -= 1
+            return QueryResult(q.name, True, pose_w2c=np.eye(4) * float(img.mean()))
+
+    Query._read = counted
+    try:
+        serial = [r.to_json() for r in localized(Loader(), qs, workers=1, read_ahead=0)]
+        state["peak"] = 0
+        piped = [r.to_json() for r in localized(Loader(), qs, workers=3, read_ahead=2)]
+    finally:
+        Query._read = original
+    assert piped == serial and [r["name"] for r in piped] == [q.name for q in qs]
+    assert 3 <= state["peak"] <= 5

@@ -4,7 +4,8 @@ query-intrinsics lines (`name MODEL W H params...`). Pixel centres at +0.5, as e
 
 from __future__ import annotations
 
-from typing import Optional, Tuple
+from dataclasses import dataclass
+from typing import List, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -76,6 +77,31 @@ def parse_intrinsics_line(line: str, where: str) -> Tuple[str, np.ndarray, Optio
     return name, K, dist, W, H
 
 
+@dataclass
+class Camera:
+    """A query's camera as COLMAP names it: model, image size and parameters, e.g.
+    `Camera("PINHOLE", 640, 480, [525, 525, 320, 240])` or `Camera.from_hloc("PINHOLE 640 480 525 525 320 240")`."""
+
+    model: str
+    width: int
+    height: int
+    params: List[float]
+
+    @classmethod
+    def from_hloc(cls, line: str) -> "Camera":
+        """`MODEL W H params...`: an hloc intrinsics line without the image name."""
+        parts = line.split()
+        try:
+            return cls(parts[0], int(parts[1]), int(parts[2]), [float(v) for v in parts[3:]])
+        except (IndexError, ValueError):
+            raise UserError(f"camera {line!r}: expected 'MODEL W H params...'") from None
+
+    def calibration(self) -> Tuple[np.ndarray, Optional[np.ndarray]]:
+        """Checked pinhole K [3,3] and OpenCV distortion (None for pinhole models)."""
+        return calibration(self.model, np.asarray(self.params, dtype=np.float64), self.width, self.height,
+                           f"camera {self.model} {self.width}x{self.height}")
+
+
 def has_distortion(dist: Optional[np.ndarray]) -> bool:
     return dist is not None and bool(np.any(dist != 0))
 
@@ -104,3 +130,29 @@ def undistort(image: np.ndarray, K: np.ndarray, dist: Optional[np.ndarray], down
     if downscale > 1:
         image = cv2.resize(image, (w, h), interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
     return image, K_out
+
+
+@dataclass
+class PosedCamera:
+    """A pinhole camera and its pose: K [3,3], image size, w2c [4,4] OpenCV world-to-camera in the
+    dataset's frame."""
+
+    name: str
+    K: np.ndarray
+    width: int
+    height: int
+    w2c: np.ndarray
+
+
+def split_cameras(outputs) -> List[PosedCamera]:
+    """The cameras of a dataparser split (nerfstudio `DataparserOutputs` with our `names` metadata), with
+    their poses taken back to the dataset's frame."""
+    c2w = outputs.transform_poses_to_original_space(outputs.cameras.camera_to_worlds, "opencv").double().numpy()
+    Ks = outputs.cameras.get_intrinsics_matrices().double().numpy()
+    sizes = zip(outputs.cameras.width[:, 0].tolist(), outputs.cameras.height[:, 0].tolist())
+    cameras = []
+    for name, P, K, (w, h) in zip(outputs.metadata["names"], c2w, Ks, sizes):
+        T = np.eye(4)
+        T[:3] = P
+        cameras.append(PosedCamera(name, K, int(w), int(h), np.linalg.inv(T)))
+    return cameras

@@ -12,7 +12,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -43,6 +43,8 @@ class QueryResult:
     stages: Dict[str, Any] = field(default_factory=dict)
     """Per-stage diagnostics (matches, inliers, how far each stage moved the pose and why it stopped)."""
     timing_s: Dict[str, float] = field(default_factory=dict)
+    camera: Optional[List[float]] = None
+    """[W, H, fx, fy, cx, cy]: the pinhole camera (of the undistorted image) that the poses refer to."""
 
     @classmethod
     def failed(cls, name: str, kind: str, why: str, **kw) -> "QueryResult":
@@ -67,13 +69,15 @@ class QueryResult:
             if err is not None:
                 out[key] = list(err)
         out.update(stages=self.stages, timing_s=self.timing_s)
+        if self.camera is not None:
+            out["camera"] = list(self.camera)
         return out
 
     @classmethod
     def from_json(cls, d: dict) -> "QueryResult":
         poses = {k: np.array(d[k], dtype=np.float64) for k in ("pose_w2c", "coarse_w2c", "gt_w2c") if d.get(k) is not None}
         return cls(d["name"], bool(d["success"]), d.get("failure"), d.get("failure_kind"), stages=d.get("stages", {}),
-                   timing_s=d.get("timing_s", {}), **poses)
+                   timing_s=d.get("timing_s", {}), camera=d.get("camera"), **poses)
 
 
 def strict(obj: Any) -> Any:

@@ -96,9 +96,13 @@ class UlflocDataParserConfig(DataParserConfig):
     train_stride: int = 1
     """Use every n-th training image (7-Scenes has 26,000)."""
     scale_factor: float = 1.0
+    """Extra scale of nerfstudio's normalised frame (undone on every pose and point that leaves the system)."""
     orientation_method: Literal["pca", "up", "vertical", "none"] = "up"
+    """nerfstudio's orientation of the normalised frame, fitted on the training poses."""
     center_method: Literal["poses", "focus", "none"] = "poses"
+    """nerfstudio's centring of the normalised frame, fitted on the training poses."""
     auto_scale_poses: bool = True
+    """Scale the training camera centres into [-1, 1] (splatfacto's densification thresholds assume it)."""
     cache_dir: Optional[Path] = None
     """Where undistorted/downscaled images go (default ~/.cache/ulfloc_ns/<hash of the data path>)."""
     triangulate_seeds: bool = True

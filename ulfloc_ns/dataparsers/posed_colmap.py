@@ -1,8 +1,10 @@
 """`posed-colmap-data`: any COLMAP model (text or binary) with known poses, an image folder and a query list.
 
-Layouts it finds by itself (first match wins): the model in `sparse_gt/0`, `sparse/0`, `sfm_gt` or
-`sparse`; the query list in `list_test.txt` or `splits/test_every8.txt`. Names in the list may be
-relative to the image folder or to the data root (`images/0001.jpg`).
+Layouts it finds by itself (first match wins): the model in `sparse_gt/0`, `sparse/0`, `sfm_gt`,
+`sparse` or `colmap/sparse/0` (what `ns-process-data images` writes); the query list in `list_test.txt`
+or `splits/test_every8.txt`. Names in the list may be relative to the image folder or to the data root
+(`images/0001.jpg`). Without a query list, every 8th image (by name, from the first) is a query, as
+nerfstudio's own interval split does.
 """
 
 from __future__ import annotations
@@ -13,12 +15,15 @@ from typing import Dict, List, Optional, Type
 
 import numpy as np
 import pycolmap
+from nerfstudio.data.utils.dataparsers_utils import get_train_eval_split_interval
+from nerfstudio.utils.rich_utils import CONSOLE
 
 from ..common.cameras import opencv_distortion
 from .base import DatasetError, Frame, SceneFrames, UlflocDataParser, UlflocDataParserConfig, check_rotation
 
-MODEL_DIRS = ("sparse_gt/0", "sparse/0", "sfm_gt", "sparse")
+MODEL_DIRS = ("sparse_gt/0", "sparse/0", "sfm_gt", "sparse", "colmap/sparse/0")
 TEST_LISTS = ("list_test.txt", "splits/test_every8.txt")
+EVAL_INTERVAL = 8
 
 
 def check_quaternions(images_txt: Path) -> None:
@@ -77,33 +82,44 @@ class PosedColmapDataParserConfig(UlflocDataParserConfig):
 
     _target: Type = field(default_factory=lambda: PosedColmapDataParser)
     colmap_path: Optional[Path] = None
-    """Model folder, relative to data (default: the first of sparse_gt/0, sparse/0, sfm_gt, sparse)."""
+    """Model folder, relative to data (default: the first of sparse_gt/0, sparse/0, sfm_gt, sparse,
+    colmap/sparse/0)."""
     images_path: Path = Path("images")
     """Image folder, relative to data."""
     test_list: Optional[Path] = None
-    """Query list, relative to data (default: list_test.txt or splits/test_every8.txt)."""
+    """Query list, relative to data (default: list_test.txt or splits/test_every8.txt; without either, every
+    8th image by name)."""
 
 
 class PosedColmapDataParser(UlflocDataParser):
     config: PosedColmapDataParserConfig
 
-    def _find(self, given: Optional[Path], candidates, what: str) -> Path:
+    def _find(self, given: Optional[Path], candidates, what: str, required: bool = True) -> Optional[Path]:
         paths = [given] if given is not None else [Path(c) for c in candidates]
         for p in paths:
             if (self.config.data / p).exists():
                 return self.config.data / p
+        if not required and given is None:
+            return None
         raise DatasetError(f"{self.config.data}: no {what} (looked for {', '.join(map(str, paths))})")
 
     def read_frames(self) -> SceneFrames:
         model = self._find(self.config.colmap_path, MODEL_DIRS, "COLMAP model")
-        test_list = self._find(self.config.test_list, TEST_LISTS, "query list")
+        test_list = self._find(self.config.test_list, TEST_LISTS, "query list", required=False)
         check_quaternions(model / "images.txt")
         try:
             rec = pycolmap.Reconstruction(model)
         except Exception as e:  # pycolmap raises plain RuntimeErrors with the C++ message
             raise DatasetError(f"{model}: cannot read the COLMAP model ({e})") from e
         frames = frames_from_reconstruction(rec, self.config.data / self.config.images_path, str(model))
-        scene = split_by_list(frames, read_name_list(test_list), str(self.config.images_path), test_list)
+        if test_list is None:
+            names = sorted(frames)
+            _, i_eval = get_train_eval_split_interval(names, EVAL_INTERVAL)
+            CONSOLE.print(f"{self.config.data}: no query list ({', '.join(TEST_LISTS)}); every {EVAL_INTERVAL}th image "
+                          f"by name is a query ({len(i_eval)} of {len(names)})")
+            scene = split_by_list(frames, [names[i] for i in i_eval], str(self.config.images_path), model)
+        else:
+            scene = split_by_list(frames, read_name_list(test_list), str(self.config.images_path), test_list)
         if rec.num_points3D() > 0:
             pts = rec.points3D.values()
             scene.points_xyz = np.array([p.xyz for p in pts])

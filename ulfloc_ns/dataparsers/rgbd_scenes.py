@@ -87,6 +87,8 @@ def depth_seed_points(frames: List[Frame], depth_path, depth_K: np.ndarray, stri
 @dataclass
 class RGBDScenesDataParserConfig(UlflocDataParserConfig):
     ground_truth: GroundTruth = "auto"
+    """Poses to train and score with: original (the dataset's), pgt (SfM pseudo ground truth) or auto
+    (pgt when its files are there)."""
     pgt_dir: Optional[Path] = None
     """Folder of the pseudo-ground-truth text files (default: the scene folder)."""
     pgt_prefix: Optional[str] = None
@@ -256,6 +258,7 @@ class TwelveScenesDataParserConfig(RGBDScenesDataParserConfig):
 
     _target: Type = field(default_factory=lambda: TwelveScenesDataParser)
     num_test_frames: Optional[int] = None
+    """Queries = the first this many frames (the first sequence), when the room has no split.txt."""
 
 
 class TwelveScenesDataParser(RGBDScenesDataParser):

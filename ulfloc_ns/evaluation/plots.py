@@ -76,9 +76,9 @@ def error_curve(results: List[QueryResult], path: Path, scene_units: bool = Fals
     return True
 
 
-def consistency_histogram(values: dict, path: Path) -> None:
+def consistency_histogram(values: dict, path: Path) -> float:
     """Histograms of the feature-consistency D(g) per fusion method ({name: [L] array}), on a common
-    axis fitted to the data."""
+    axis fitted to the data (0 to just above its 99.5th percentile). Returns the axis's upper end."""
     finite = {k: v[np.isfinite(v)] for k, v in values.items()}
     everything = np.concatenate([v for v in finite.values()] + [np.zeros(0)])
     hi = float(np.quantile(everything, 0.995)) * 1.05 if len(everything) else 1.0
@@ -93,3 +93,4 @@ def consistency_histogram(values: dict, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     plt.close(fig)
+    return hi

@@ -15,20 +15,16 @@ def psnr(a: np.ndarray, b: np.ndarray) -> float:
     return float("inf") if mse == 0 else -10.0 * np.log10(mse)
 
 
-def split_psnr(pipeline, split: Literal["train", "test"] = "test") -> float:
-    """Mean PSNR of the model's renders against the split's (undistorted) images.
-
-    `pipeline` is a nerfstudio pipeline whose datamanager holds an ulfloc dataparser.
-    """
-    dm = pipeline.datamanager
-    outputs = dm.train_dataparser_outputs if split == "train" else dm.dataparser.get_dataparser_outputs(split="test")
-    was_training = pipeline.training
-    pipeline.eval()
+def split_psnr(tm, split: Literal["train", "test"] = "test") -> float:
+    """Mean PSNR of the model's renders against the split's (undistorted) images, for a `TrainedMap`."""
+    outputs, model = tm.split_outputs(split), tm.model
+    was_training = model.training
+    model.eval()
     values = []
     for i, path in enumerate(outputs.image_filenames):
         gt = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
         with torch.no_grad():
-            out = pipeline.model.get_outputs_for_camera(outputs.cameras[i : i + 1].to(pipeline.device))
+            out = model.get_outputs_for_camera(outputs.cameras[i : i + 1].to(model.device))
         values.append(psnr(out["rgb"].cpu().numpy(), gt))
-    pipeline.train(was_training)
+    model.train(was_training)
     return float(np.mean(values))

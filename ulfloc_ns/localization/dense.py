@@ -26,21 +26,35 @@ from .lgcv import lgcv
 
 @dataclass
 class DenseMatchConfig:
+    """Dense render-and-match: 1/8-grid matches, LGCV, fine offsets, lifting through the rendered depth."""
+
     temperature: float = 0.1
+    """Dual-softmax temperature T of the coarse (1/8-grid) matching."""
     coarse_threshold: float = 0.0
     """Minimum dual-softmax confidence of a coarse match."""
     fine_threshold: float = 0.0
+    """Minimum dual-softmax confidence of a match inside an 8x8 window (`fine` = window)."""
     use_lgcv: bool = True
+    """Reject coarse matches with Local Geometric Consistency Verification."""
     lgcv_k: int = 8
+    """LGCV: nearest neighbours each match is compared with."""
     lgcv_tau_a: float = 0.9659
+    """LGCV: a triangle (the match and two neighbours) agrees in angle when the cosines of its angle at the
+    match, in query and render, differ by less than 1 - tau_a."""
     lgcv_tau_s: float = 0.1
+    """LGCV: a triangle agrees in scale when its three render/query side-length ratios differ by less than
+    tau_s times their mean."""
     lgcv_min_support: int = 4
+    """LGCV: agreeing triangles a match needs to be kept."""
     lgcv_radius: float = 50.0
     """Neighbour radius in working-resolution pixels (640-px long edge by default)."""
     fine: Literal["auto", "learned", "window", "none"] = "auto"
+    """Sub-cell refinement: the extractor's learned offsets (XFeat), 8x8-window matching, or none (auto:
+    learned when the extractor has them)."""
     fine_confidence: float = 0.25
     """Minimum confidence of a learned fine offset (XFeat's default)."""
     min_alpha: float = 0.5
+    """Render pixels less opaque than this are not matched or lifted (their depth is not the surface's)."""
 
 
 def dual_softmax_mnn(a: Tensor, b: Tensor, temperature: float, threshold: float, valid_b=None) -> Tuple[Tensor, Tensor, Tensor]:

@@ -15,16 +15,18 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional, Tuple
+from typing import Optional, Tuple, Union
 
 import cv2
 import numpy as np
 import torch
 
+from ..common.cameras import Camera
 from ..common.errors import UserError
 from ..common.geometry import SimilarityTransform
 from ..common.queries import Query
 from ..common.results import QueryResult
+from ..common.timing import Stopwatch
 from ..features import Extractor
 from ..landmarks.io import Landmarks
 from .coarse import match_landmarks
@@ -76,18 +78,22 @@ class Localizer:
         self.lm_desc = landmarks.descriptors.to(extractor.device).float()
         self.long_edge = landmarks.info.get("long_edge")  # queries are detected at the map's resolution
 
-    def coarse(self, image: torch.Tensor, K: np.ndarray) -> Coarse:
+    def coarse(self, image: torch.Tensor, K: np.ndarray, watch: Optional[Stopwatch] = None) -> Coarse:
         """Keypoints matched to landmarks, PnP, and the support test, for an image [3,H,W] in [0,1]."""
-        kp = self.extractor.detect_resized(image, self.long_edge)
+        watch = watch or Stopwatch()
+        with watch("extract"):
+            kp = self.extractor.detect_resized(image, self.long_edge)
         H, W = image.shape[-2:]
         stats = {"keypoints": len(kp.keypoints)}
         none = np.zeros((0, 2))
         if len(kp.keypoints) < 4:
             return Coarse(None, stats, none, ("keypoints", f"{len(kp.keypoints)} keypoints"))
-        qi, li = match_landmarks(kp.descriptors, self.lm_desc, self.cfg.match_threshold, self.cfg.mutual)
-        p2d, ids = kp.keypoints[qi].double().cpu().numpy(), li.cpu().numpy()
+        with watch("match"):
+            qi, li = match_landmarks(kp.descriptors, self.lm_desc, self.cfg.match_threshold, self.cfg.mutual)
+            p2d, ids = kp.keypoints[qi].double().cpu().numpy(), li.cpu().numpy()
         stats["matches"] = len(qi)
-        res = solve_pnp(p2d, self.lm_xyz[ids], K, W, H, self.cfg.coarse_reproj * max(W, H) / 640)
+        with watch("pnp"):
+            res = solve_pnp(p2d, self.lm_xyz[ids], K, W, H, self.cfg.coarse_reproj * max(W, H) / 640)
         stats["inliers"] = 0 if res is None else res.num_inliers
         if res is None:
             return Coarse(None, stats, none, ("coarse", f"coarse PnP failed on {len(qi)} matches"))
@@ -104,34 +110,93 @@ class Localizer:
                                                         f"of the image < {100 * self.cfg.min_spread:g} %"))
         return Coarse(res.w2c, stats, inl)
 
-    def localize(self, query: Query) -> QueryResult:
-        t0 = time.perf_counter()
-        out = QueryResult(query.name, gt_w2c=query.gt_w2c)
+    @classmethod
+    def from_run(cls, config: Union[str, Path], landmarks: Optional[Union[str, Path]] = None,
+                 settings: Optional[LocalizeConfig] = None, device: Optional[str] = None,
+                 superpoint_weights: Optional[Path] = None) -> "Localizer":
+        """The localizer of a trained run with `ns-localize localize`'s defaults (or `settings`).
+
+        Args:
+            config: the run's config.yml. Only the run folder is read (checkpoint,
+                dataparser_transforms.json, landmarks.pt), not the training images.
+            landmarks: landmark file (default: landmarks.pt beside config.yml).
+            device: torch device (default: cuda when available).
+            superpoint_weights: MagicLeap's superpoint_v1.pth, for landmarks built with SuperPoint.
+        """
+        from ..loading import load_map
+
+        config = Path(config)
+        return cls.from_map(load_map(config, device), landmarks or config.parent / "landmarks.pt", settings,
+                            superpoint_weights)
+
+    @classmethod
+    def from_map(cls, tm, landmarks: Union[str, Path], settings: Optional[LocalizeConfig] = None,
+                 superpoint_weights: Optional[Path] = None, pictures: Optional[Path] = None) -> "Localizer":
+        """The localizer of a loaded `TrainedMap` (ulfloc_ns.loading) and its landmark file, on the map's device."""
+        from ..features import load_extractor
+        from ..loading import load_landmarks
+
+        settings = settings or LocalizeConfig()
+        lm = load_landmarks(Path(landmarks), tm)
+        extractor = load_extractor(lm.info.get("features", "xfeat"), settings.num_keypoints, superpoint_weights,
+                                   str(tm.model.device))
+        return cls(lm, extractor, settings, tm.model, tm.frame, pictures)
+
+    @staticmethod
+    def _query(image: Union[np.ndarray, str, Path], camera: Optional[Union[Camera, str]], name: Optional[str]) -> Query:
+        path = None if isinstance(image, np.ndarray) else Path(image)
+        name = name or (path.name if path is not None else "image")
         try:
-            img, K = query.load()
+            if camera is None:
+                raise UserError(f"{name}: an image needs its camera")
+            camera = Camera.from_hloc(camera) if isinstance(camera, str) else camera
+            K, dist = camera.calibration()
+        except UserError as e:
+            return Query(name, path, np.eye(3), (0, 0), error=str(e))
+        return Query(name, path, K, (camera.width, camera.height), dist,
+                     image=image if path is None else None)
+
+    def localize(self, query: Union[Query, np.ndarray, str, Path], camera: Optional[Union[Camera, str]] = None,
+                 name: Optional[str] = None) -> QueryResult:
+        """Localizes one query: a `Query`, or an image (file path, or [H,W,3] uint8 RGB array) with its
+        `camera` (a `Camera`, or an hloc line 'MODEL W H params...'). Never raises for a bad image or camera:
+        the result says why it failed. The pose is world-to-camera in the dataset's frame."""
+        if not isinstance(query, Query):
+            query = self._query(query, camera, name)
+
+        out = QueryResult(query.name, gt_w2c=query.gt_w2c)
+        watch = Stopwatch()
+        t0 = time.perf_counter()
+        self._localize(query, out, watch)
+        out.timing_s = {**watch.seconds, "total": time.perf_counter() - t0}
+        return out
+
+    def _localize(self, query: Query, out: QueryResult, watch: Stopwatch) -> None:
+        """Fills `out`, stopping at the first failure; `watch` times the steps."""
+        try:
+            with watch("read"):
+                img, K = query.load()
         except UserError as e:
             out.failure, out.failure_kind = str(e), "input"
-            return out
+            return
+        out.camera = [img.shape[1], img.shape[0], K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
         image = torch.from_numpy(img).to(self.extractor.device).permute(2, 0, 1).float() / 255.0
-        coarse = self.coarse(image, K)
+        coarse = self.coarse(image, K, watch)
         out.stages["coarse"] = coarse.stats
-        out.timing_s["coarse"] = time.perf_counter() - t0
         if coarse.failure is not None:
             out.failure_kind, out.failure = coarse.failure
-            return out
+            return
         out.coarse_w2c = pose = coarse.pose
         if self.refiner is not None:
-            pose, stages, failure = self.refiner.refine(pose, image, K)
+            pose, stages, failure = self.refiner.refine(pose, image, K, watch)
             out.stages.update(stages)
-            out.timing_s.update({k: v["seconds"] for k, v in stages.items()})
             if failure is not None:
                 out.failure_kind, out.failure = "refinement", failure
-                return out
+                return
         out.success, out.pose_w2c = True, pose
-        out.timing_s["total"] = time.perf_counter() - t0
         if self.pictures is not None:
-            self.picture(out, img, K, coarse.keypoints)
-        return out
+            with watch("pictures"):
+                self.picture(out, img, K, coarse.keypoints)
 
     def picture(self, result: QueryResult, image: np.ndarray, K: np.ndarray, keypoints: np.ndarray) -> None:
         """The query beside the render at its final pose, with the coarse inliers, titled with the errors."""

@@ -9,7 +9,7 @@ from typing import List
 import numpy as np
 from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
 
-from ..common.cameras import parse_intrinsics_line
+from ..common.cameras import parse_intrinsics_line, split_cameras
 from ..common.errors import UserError
 from ..common.queries import Query
 
@@ -19,15 +19,8 @@ IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 def split_queries(outputs: DataparserOutputs) -> List[Query]:
     """A dataparser split as queries: its (already undistorted) image files, pinhole K, and ground truth in
     the dataset's frame."""
-    c2w = outputs.transform_poses_to_original_space(outputs.cameras.camera_to_worlds, "opencv").double().numpy()
-    Ks = outputs.cameras.get_intrinsics_matrices().double().numpy()
-    sizes = zip(outputs.cameras.width[:, 0].tolist(), outputs.cameras.height[:, 0].tolist())
-    queries = []
-    for i, (name, path, P, K, size) in enumerate(zip(outputs.metadata["names"], outputs.image_filenames, c2w, Ks, sizes)):
-        T = np.eye(4)
-        T[:3] = P
-        queries.append(Query(name, Path(path), K, size, gt_w2c=np.linalg.inv(T), index=i))
-    return queries
+    return [Query(c.name, Path(path), c.K, (c.width, c.height), gt_w2c=c.w2c, index=i)
+            for i, (c, path) in enumerate(zip(split_cameras(outputs), outputs.image_filenames))]
 
 
 def folder_queries(folder: Path, intrinsics: Path) -> List[Query]:

@@ -22,6 +22,7 @@ import torch.nn.functional as F
 
 from ..features import Extractor
 from ..common.geometry import SimilarityTransform, nearest_rotation, pose_error, scale_intrinsics
+from ..common.timing import Stopwatch
 from .align import AlignConfig, align
 from .dense import DenseMatchConfig, dense_matches, lift
 from .pnp import count_inliers, solve_pnp
@@ -71,40 +72,46 @@ class Refiner:
         rgb = (render[0, ..., :3] + (1 - alpha[0]) * self.cfg.background).clamp(0, 1).permute(2, 0, 1)
         return rgb, render[0, ..., 3], alpha[0, ..., 0]
 
-    def match_once(self, pose: np.ndarray, fq: torch.Tensor, K: np.ndarray, W: int, H: int):
+    def match_once(self, pose: np.ndarray, fq: torch.Tensor, K: np.ndarray, W: int, H: int, watch: Stopwatch):
         """One render-and-match round from `pose` (dataset w2c). Returns the new pose (None when not
         accepted), stats and the round's correspondences: query pixels [N,2], points [N,3] (dataset frame)
         and the RANSAC threshold in query pixels."""
         dev = self.extractor.device
         Ww, Hw = self.working_size(W, H)
         Kw = scale_intrinsics(torch.from_numpy(K), Ww / W, Hw / H)
-        rgb, depth, alpha, view = self.render(pose, Kw.numpy(), Ww, Hw)
-        fr = self.extractor.dense(rgb[None], raw=True)[0]
-        q_px, r_px, stats = dense_matches(fq, fr, alpha, self.cfg.dense, self.extractor)
-        X, ok = lift(r_px.double(), depth.double(), alpha.double(), Kw.double().to(dev), view.double(),
-                     self.cfg.dense.min_alpha)
-        p3d = self.frame.points_to_dataset(X.cpu()).numpy()
-        p2d = (q_px[ok].double().cpu() * torch.tensor([W / Ww, H / Hw], dtype=torch.float64)).numpy()
+        with watch("render"):
+            rgb, depth, alpha, view = self.render(pose, Kw.numpy(), Ww, Hw)
+        with watch("extract"):
+            fr = self.extractor.dense(rgb[None], raw=True)[0]
+        with watch("match"):
+            q_px, r_px, stats = dense_matches(fq, fr, alpha, self.cfg.dense, self.extractor)
+            X, ok = lift(r_px.double(), depth.double(), alpha.double(), Kw.double().to(dev), view.double(),
+                         self.cfg.dense.min_alpha)
+            p3d = self.frame.points_to_dataset(X.cpu()).numpy()
+            p2d = (q_px[ok].double().cpu() * torch.tensor([W / Ww, H / Hw], dtype=torch.float64)).numpy()
         thr = self.cfg.reproj * max(Ww, Hw) / 640 * W / Ww  # in query pixels
         stats["correspondences"] = len(p2d)
-        res = solve_pnp(p2d, p3d, K, W, H, thr, max_iterations=1000, min_iterations=100)
+        with watch("pnp"):
+            res = solve_pnp(p2d, p3d, K, W, H, thr, max_iterations=1000, min_iterations=100)
+            stats["previous_pose_inliers"] = count_inliers(pose, p2d, p3d, K, thr)
         stats["inliers"] = 0 if res is None else res.num_inliers
-        stats["previous_pose_inliers"] = count_inliers(pose, p2d, p3d, K, thr)
         stats["accepted"] = res is not None and res.num_inliers >= max(self.cfg.min_inliers, stats["previous_pose_inliers"])
         if res is not None:
             stats["pose_w2c"] = res.w2c.tolist()
         return (res.w2c if stats["accepted"] else None), stats, (p2d, p3d, thr)
 
-    def render_and_match(self, pose: np.ndarray, image: torch.Tensor, K: np.ndarray):
+    def render_and_match(self, pose: np.ndarray, image: torch.Tensor, K: np.ndarray, watch: Optional[Stopwatch] = None):
         """`iters` rounds from `pose` (dataset w2c) for an image [3,H,W] in [0,1] with pinhole K: the final
         pose, each round's stats and the last round's correspondences (see `match_once`)."""
         H, W = image.shape[-2:]
         Ww, Hw = self.working_size(W, H)
-        resized = F.interpolate(image[None], (Hw, Ww), mode="bicubic", align_corners=False, antialias=True).clamp(0, 1)
-        fq = self.extractor.dense(resized, raw=True)[0]
+        watch = watch or Stopwatch()
+        with watch("extract"):
+            resized = F.interpolate(image[None], (Hw, Ww), mode="bicubic", align_corners=False, antialias=True).clamp(0, 1)
+            fq = self.extractor.dense(resized, raw=True)[0]
         rounds = []
         for _ in range(self.cfg.iters):
-            new, stats, matches = self.match_once(pose, fq, K, W, H)
+            new, stats, matches = self.match_once(pose, fq, K, W, H, watch)
             rounds.append(stats)
             pose = new if new is not None else pose
         return pose, rounds, matches
@@ -121,7 +128,8 @@ class Refiner:
         view, stats = align(lambda v: self.render_view(v, Ka, Wa, Ha), query, Ka, views, self.cfg.align)
         return nearest_rotation(self.frame.viewmat_to_dataset(view.double().cpu()).numpy()), stats
 
-    def refine(self, pose: np.ndarray, image: torch.Tensor, K: np.ndarray) -> Tuple[np.ndarray, dict, Optional[str]]:
+    def refine(self, pose: np.ndarray, image: torch.Tensor, K: np.ndarray,
+               watch: Optional[Stopwatch] = None) -> Tuple[np.ndarray, dict, Optional[str]]:
         """Both stages from a coarse pose (dataset w2c) for an image [3,H,W] in [0,1] with pinhole K.
 
         Returns:
@@ -132,9 +140,10 @@ class Refiner:
         """
         out: dict = {}
         coarse, matches = pose, None
+        watch = watch or Stopwatch()
         if self.cfg.iters > 0:
             t0 = time.perf_counter()
-            pose, rounds, matches = self.render_and_match(pose, image, K)
+            pose, rounds, matches = self.render_and_match(pose, image, K, watch)
             out["render_and_match"] = {"rounds": rounds, "moved": pose_error(pose, coarse),
                                        "seconds": time.perf_counter() - t0}
             if not any(r["accepted"] for r in rounds) and rounds[0]["previous_pose_inliers"] < self.cfg.min_inliers:
@@ -144,11 +153,13 @@ class Refiner:
         if self.cfg.align.rounds > 0:
             t0 = time.perf_counter()
             before = pose
-            pose, stats = self.align(image, K, [coarse, pose] if self.cfg.iters > 0 else [coarse])
+            with watch("align"):
+                pose, stats = self.align(image, K, [coarse, pose] if self.cfg.iters > 0 else [coarse])
             if matches is not None:
                 # The matches are evidence the photometric fit never saw: a pose that explains far fewer
                 # of them than the matched pose has drifted into a flaw of the map.
-                support = [count_inliers(p, matches[0], matches[1], K, matches[2]) for p in (pose, before)]
+                with watch("pnp"):
+                    support = [count_inliers(p, matches[0], matches[1], K, matches[2]) for p in (pose, before)]
                 stats["match_support"] = support
                 if support[0] < self.cfg.align.min_match_support * support[1]:
                     pose, stats["stopped"] = before, stats["stopped"] + "; undone: contradicts the matches"

@@ -18,9 +18,11 @@ import fcntl
 import hashlib
 import json
 import os
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable, Dict, Iterator, List, Optional, Sequence
+from typing import Callable, Deque, Dict, Iterator, List, Optional, Sequence
 
 from ..common.errors import UserError
 from ..common.poses import write_poses
@@ -106,15 +108,49 @@ def _append(log: Path) -> Iterator:
         f.close()
 
 
+def localized(localizer, queries: Sequence[Query], workers: int = 1, read_ahead: int = 2) -> Iterator[QueryResult]:
+    """The results of `queries`, in their order. A background thread reads, decodes and undistorts the
+    images of the next `workers + read_ahead` queries; `workers` threads localize that many queries at
+    once (torch, OpenCV and poselib release the GIL, so one query's PnP and reading overlap another's
+    extraction and rendering). Each query's result is the serial loop's: the localizer keeps no state
+    between queries. At most `workers + read_ahead` images are in memory."""
+    if workers <= 1 and read_ahead <= 0:
+        yield from (localizer.localize(q) for q in queries)
+        return
+    reader = ThreadPoolExecutor(1, thread_name_prefix="ulfloc-read")
+    pool = ThreadPoolExecutor(max(1, workers), thread_name_prefix="ulfloc-localize")
+    jobs: Deque[Future] = deque()
+    pending = iter(queries)
+
+    def submit() -> None:
+        q = next(pending, None)
+        if q is not None:
+            q.read_ahead(reader)
+            jobs.append(pool.submit(localizer.localize, q))
+
+    try:
+        for _ in range(max(1, workers) + read_ahead):
+            submit()
+        while jobs:
+            result = jobs.popleft().result()
+            submit()
+            yield result
+    finally:  # an interruption or an error: queries not started are dropped, running ones finish
+        for ex in (pool, reader):
+            ex.shutdown(wait=True, cancel_futures=True)
+
+
 def run_queries(localizer, queries: Sequence[Query], output_dir: Path, run: dict,
                 thresholds: str = "indoor", scene_units: bool = False,
-                progress: Optional[Callable[[], None]] = None, shard: Shard = Shard()) -> Optional[dict]:
+                progress: Optional[Callable[[], None]] = None, shard: Shard = Shard(),
+                workers: int = 1, read_ahead: int = 2) -> Optional[dict]:
     """Localizes this process's share of `queries` not already finished in `output_dir`, then writes the
     outputs (rank 0).
 
     Args:
         localizer: anything with `localize(Query) -> QueryResult`.
         run: the run's description (see `describe_run`), kept in run.json and checked when resuming.
+        workers, read_ahead: the pipeline of `localized` (the results do not depend on them).
     Returns:
         the summary (also in summary.json); None on ranks other than 0.
     """
@@ -123,13 +159,15 @@ def run_queries(localizer, queries: Sequence[Query], output_dir: Path, run: dict
     done = read_done(output_dir)
     log = output_dir / ("results.jsonl" if shard.world_size == 1 else f"results.rank{shard.rank}.jsonl")
     mine = [q for q in queries if shard.takes(q.index)]
+    if progress:
+        for _ in range(sum(q.name in done for q in mine)):
+            progress()
     with _append(log) as f:
-        for q in mine:
-            if q.name not in done:
-                done[q.name] = localizer.localize(q)
-                f.write((dumps(done[q.name].to_json()) + "\n").encode())
-                f.flush()
-                os.fsync(f.fileno())
+        for result in localized(localizer, [q for q in mine if q.name not in done], workers, read_ahead):
+            done[result.name] = result
+            f.write((dumps(result.to_json()) + "\n").encode())
+            f.flush()
+            os.fsync(f.fileno())
             if progress:
                 progress()
     names = shard.gather_order([(q.index, q.name) for q in mine])

@@ -4,6 +4,7 @@
     ns-localize localize --load-config outputs/.../config.yml [--queries test | --queries DIR --intrinsics FILE] --output-dir DIR
     torchrun --nproc-per-node 4 -m ulfloc_ns.scripts.localize localize ...   (queries sharded over 4 GPUs)
     ns-localize evaluate --poses DIR/poses.txt --load-config outputs/.../config.yml
+    ns-localize export --load-config outputs/.../config.yml --output-dir DIR [--localization DIR]
     ns-localize demo
 """
 
@@ -14,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Optional
 
+import numpy as np
 import tyro
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
@@ -91,11 +93,10 @@ class Consistency:
         from ..common.results import write_json
         from ..evaluation.plots import consistency_histogram
         from ..landmarks.build import consistency_report, consistency_summary
-        from ..landmarks.io import Landmarks
-        from ..loading import load_map
+        from ..loading import load_landmarks, load_map
 
         tm = load_map(self.load_config, self.device, self.data)
-        lm = _checked_landmarks(self.landmarks or _default_landmarks(self.load_config), tm)
+        lm = load_landmarks(self.landmarks or _default_landmarks(self.load_config), tm)
         values = consistency_report(tm, lm, self.device, self.superpoint_weights)
         summary = consistency_summary(values)
         self.output_dir.mkdir(parents=True, exist_ok=True)
@@ -103,15 +104,6 @@ class Consistency:
         consistency_histogram(values, self.output_dir / "consistency.png")
         CONSOLE.print(summary)
         return summary
-
-
-def _checked_landmarks(path: Path, tm):
-    """The landmark file, refused unless it was built from this map in this frame."""
-    from ..landmarks.io import Landmarks
-
-    lm = Landmarks.load(path)
-    lm.check_map(tm.frame.points_to_dataset(tm.model.means.detach().double().cpu()), path)
-    return lm
 
 
 @dataclass
@@ -137,6 +129,11 @@ class Localize:
     """Report translations in scene units (datasets without metric scale) instead of cm."""
     pictures: bool = False
     """Also write PNGs: query beside the render at the final pose with the coarse inliers, and the error curve."""
+    workers: int = 1
+    """Queries localized at once, in threads (one query's PnP and reading overlap another's GPU work);
+    the results do not depend on it."""
+    read_ahead: int = 2
+    """Queries whose images a background thread reads and undistorts ahead of the localizer."""
     device: Optional[str] = None
     """Torch device (default: cuda when available, else cpu; under torchrun cuda:LOCAL_RANK)."""
     data: Optional[Path] = None
@@ -150,7 +147,6 @@ class Localize:
         import torch
 
         from ..common.results import write_json
-        from ..features import load_extractor
         from ..loading import load_map
         from ..localization.distributed import Shard
         from ..localization.localizer import Localizer
@@ -162,22 +158,21 @@ class Localize:
         shard = Shard.from_env()
         device = self.device or (f"cuda:{shard.local_rank}" if torch.cuda.is_available() else "cpu")
         tm = load_map(self.load_config, device, self.data)
-        landmarks = self.landmarks or _default_landmarks(self.load_config)
-        lm = _checked_landmarks(landmarks, tm)
-        if self.queries == "test":
+        if self.queries == "test":  # the dataset is read here only: a folder of photos needs the run folder alone
             queries, described = split_queries(tm.split_outputs("test")), {"split": "test"}
         else:
             queries = folder_queries(Path(self.queries), self.intrinsics)
             described = {"folder": str(Path(self.queries).resolve()), "intrinsics": str(self.intrinsics.resolve())}
-        ext = load_extractor(lm.info.get("features", "xfeat"), self.settings.num_keypoints, self.superpoint_weights, device)
+        landmarks = self.landmarks or _default_landmarks(self.load_config)
         pictures = self.output_dir / "pictures" if self.pictures else None
-        loc = Localizer(lm, ext, self.settings, tm.model, tm.frame, pictures)
+        loc = Localizer.from_map(tm, landmarks, self.settings, self.superpoint_weights, pictures)
         run = describe_run(asdict(self.settings), self.load_config, tm.checkpoint, tm.step, landmarks, described)
         with _progress() as bar:
             task = bar.add_task(f"localizing (process {shard.rank + 1} of {shard.world_size})",
                                 total=sum(shard.takes(q.index) for q in queries))
             summary = run_queries(loc, queries, self.output_dir, run, self.thresholds, self.scene_units,
-                                  progress=lambda: bar.advance(task), shard=shard)
+                                  progress=lambda: bar.advance(task), shard=shard, workers=self.workers,
+                                  read_ahead=self.read_ahead)
         shard.close()
         if summary is None:
             return None
@@ -275,6 +270,55 @@ class Demo:
         return summary
 
 
+@dataclass
+class Export:
+    """Write the map in the dataset's own frame: its splats (3DGS .ply, as ns-export's but not normalised),
+    the landmarks (.ply, votes and views as scalar fields) and a COLMAP text model of the training cameras
+    and the localized queries, with the landmarks as points."""
+
+    load_config: Path
+    """config.yml of an `ns-train ulfloc` run."""
+    output_dir: Path
+    """Folder for splat.ply, landmarks.ply and colmap/."""
+    landmarks: Optional[Path] = None
+    """Landmark file (default: landmarks.pt beside config.yml)."""
+    localization: Optional[Path] = None
+    """A `localize` output folder: its localized queries join the COLMAP model."""
+    data: Optional[Path] = None
+    """Dataset folder, if it moved since training (read only for landmark files without training cameras)."""
+
+    def main(self) -> dict:
+        from ..common.cameras import PosedCamera, split_cameras
+        from ..export import base_colors, gaussians_in_dataset_frame, write_colmap_model, write_landmarks_ply, write_splat_ply
+        from ..loading import load_landmarks, load_map
+        from ..localization.run import results_of
+
+        tm = load_map(self.load_config, "cpu", self.data)
+        g = gaussians_in_dataset_frame(tm.model, tm.frame)
+        written = {"splats": write_splat_ply(self.output_dir / "splat.ply", g)}
+        lm = load_landmarks(self.landmarks or _default_landmarks(self.load_config), tm)
+        rgb = base_colors(g["features_dc"][lm.gaussian_ids.long().numpy()], tm.model.config.sh_degree > 0)
+        xyz = lm.xyz.double().numpy()
+        write_landmarks_ply(self.output_dir / "landmarks.ply", xyz, rgb, lm.votes.numpy(), lm.views.numpy())
+        stored = lm.info.get("train_cameras")
+        cameras = ([PosedCamera(c["name"], np.array(c["K"]), *c["size"], np.array(c["w2c"])) for c in stored]
+                   if stored is not None else split_cameras(tm.train_outputs))
+        written.update(landmarks=len(lm), train_cameras=len(cameras), queries=0)
+        if self.localization is not None:
+            names = {c.name for c in cameras}
+            for r in results_of(self.localization / "results.json"):
+                if r.success and r.camera is not None:
+                    W, H, fx, fy, cx, cy = r.camera
+                    name = r.name if r.name not in names else f"query/{r.name}"
+                    cameras.append(PosedCamera(name, np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), int(W), int(H),
+                                               r.pose_w2c))
+                    written["queries"] += 1
+        write_colmap_model(self.output_dir / "colmap", cameras, xyz, rgb)
+        CONSOLE.print(f"{written['splats']} splats, {len(lm)} landmarks, {written['train_cameras']} training cameras "
+                      f"and {written['queries']} localized queries in the dataset's frame -> {self.output_dir}")
+        return written
+
+
 def print_summary(summary: dict, where: Path) -> None:
     unit = summary["units"]["translation"]
     table = Table(title="localization summary")
@@ -295,8 +339,8 @@ def print_summary(summary: dict, where: Path) -> None:
     CONSOLE.print(f"outputs in {where}")
 
 
-COMMANDS = {"build-landmarks": BuildLandmarks, "localize": Localize, "evaluate": Evaluate, "consistency": Consistency,
-            "demo": Demo}
+COMMANDS = {"build-landmarks": BuildLandmarks, "localize": Localize, "evaluate": Evaluate, "export": Export,
+            "consistency": Consistency, "demo": Demo}
 
 
 def entrypoint() -> None:

@@ -1,0 +1,34 @@
+"""The Python API of the README: a localizer from a run folder, one image in, a typed result out."""
+
+import json
+
+import numpy as np
+
+import ulfloc_ns
+from ulfloc_ns.common.geometry import pose_error
+from ulfloc_ns.common.queries import read_image
+
+
+def test_localize_one_image_from_a_run(localized, synthetic_root):
+    config, lm, run, _, command = localized
+    loc = ulfloc_ns.Localizer.from_run(config, landmarks=lm, settings=command.settings, device="cpu")
+    results = {r["name"]: r for r in json.loads((run / "results.json").read_text())}
+    name = next(n for n, r in results.items() if r["success"])
+    gt = np.array(results[name]["gt_w2c"])
+    line = " ".join((synthetic_root / "sparse" / "0" / "cameras.txt").read_text().split()[1:])  # PINHOLE W H fx fy cx cy
+
+    from_file = loc.localize(synthetic_root / "images" / name, line)
+    assert isinstance(from_file, ulfloc_ns.QueryResult) and from_file.success, from_file.failure
+    # The CLI's pose for the same image and settings, and as close to the truth as the map allows.
+    assert np.allclose(from_file.pose_w2c, results[name]["pose_w2c"], rtol=1e-6, atol=1e-8)
+    t, r = pose_error(from_file.pose_w2c, gt)
+    assert t < 0.05 and r < 1.0 and from_file.timing_s["total"] > 0 and from_file.stages["coarse"]["inliers"] >= 10
+
+    pixels = read_image(synthetic_root / "images" / name)
+    from_array = loc.localize(pixels, ulfloc_ns.Camera.from_hloc(line), name=name)
+    assert from_array.success and np.allclose(from_array.pose_w2c, from_file.pose_w2c, atol=1e-6)
+
+    bad = loc.localize(pixels, "PINHOLE 160 120 -5 -5 80 60")
+    assert not bad.success and bad.failure_kind == "input" and "focal lengths must be positive" in bad.failure
+    small = loc.localize(pixels[:60], line)
+    assert not small.success and "the image is 160x60" in small.failure
