@@ -306,7 +306,12 @@ class Export:
         written.update(landmarks=len(lm), train_cameras=len(cameras), queries=0)
         if self.localization is not None:
             names = {c.name for c in cameras}
-            for r in results_of(self.localization / "results.json"):
+            results = results_of(self.localization / "results.json")
+            unknown = sum(r.success and r.camera is None for r in results)
+            if unknown:
+                CONSOLE.print(f"[yellow]{self.localization / 'results.json'}: {unknown} localized queries name no camera "
+                              "(localized by an older version); they are left out of the COLMAP model")
+            for r in results:
                 if r.success and r.camera is not None:
                     W, H, fx, fy, cx, cy = r.camera
                     name = r.name if r.name not in names else f"query/{r.name}"
