@@ -111,7 +111,7 @@ def _append(log: Path) -> Iterator:
 def localized(localizer, queries: Sequence[Query], workers: int = 1, read_ahead: int = 2) -> Iterator[QueryResult]:
     """The results of `queries`, in their order. A background thread reads, decodes and undistorts the
     images of the next `workers + read_ahead` queries; `workers` threads localize that many queries at
-    once (torch, OpenCV and poselib release the GIL, so one query's PnP and reading overlap another's
+    once (torch and OpenCV release the GIL, so one query's reading and array work overlap another's
     extraction and rendering). Each query's result is the serial loop's: the localizer keeps no state
     between queries. At most `workers + read_ahead` images are in memory."""
     if workers <= 1 and read_ahead <= 0:
