@@ -19,6 +19,7 @@ from ulfloc_ns.localization.localizer import Localizer, LocalizeConfig
 from ulfloc_ns.localization.queries import split_queries
 from ulfloc_ns.localization.refine import RefineConfig
 from ulfloc_ns.scripts.localize import Consistency, Evaluate
+from ulfloc_ns.synthetic import SyntheticConfig
 
 from ..conftest import REFINE_LONG_EDGE
 
@@ -32,9 +33,14 @@ def test_coarse_then_refined_accuracy(localized):
     assert summary["num_localized"] >= 7, summary["failures"]
     for stage in (coarse, final):
         assert stage["median_rotation"] < 1.0 and stage["median_translation"] / 100 < 0.02 * SCENE_SIZE
-    # Refinement improves on the coarse pose.
-    assert final["median_rotation"] < coarse["median_rotation"]
+    # Refinement improves on the coarse pose: in translation and in the share within 1 cm / 1 deg. Both
+    # stages' median rotations lie within a query pixel (0.44 deg at 160x120) of the truth, where the
+    # median of 8 queries swings with the machine the map was trained on (0.43 -> 0.23 deg on one,
+    # 0.26 -> 0.32 on another), so rotation is held to staying within a pixel of the coarse pose.
     assert final["median_translation"] < coarse["median_translation"]
+    assert final["recall"]["1cm/1deg"] > coarse["recall"]["1cm/1deg"]
+    pixel_deg = np.degrees(1 / SyntheticConfig().focal)
+    assert final["median_rotation"] < coarse["median_rotation"] + pixel_deg
     pictures = sorted((run / "pictures").glob("frame_*.png"))
     assert (run / "pictures" / "error_curve.png").is_file() and len(pictures) >= 6
     assert all(p.name.count(".") == 1 for p in pictures)  # frame_0000.png, not frame_0000.png.png
