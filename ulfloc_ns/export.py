@@ -22,7 +22,7 @@ from gsplat.cuda._torch_impl import _spherical_harmonics
 from scipy.spatial.transform import Rotation
 from torch import Tensor
 
-from .common.cameras import PosedCamera
+from .common.cameras import PosedCamera, posed_reconstruction
 from .common.geometry import SimilarityTransform
 
 SH_C0 = 0.28209479177387814
@@ -125,13 +125,7 @@ def write_landmarks_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray, votes: np.
 def write_colmap_model(folder: Path, cameras: Sequence[PosedCamera], points: np.ndarray, colors: np.ndarray) -> None:
     """A COLMAP text model (cameras.txt, images.txt, points3D.txt): one PINHOLE camera per image, and the
     points [P,3] with colours [P,3] uint8 (no tracks: they are landmarks, not triangulations)."""
-    rec = pycolmap.Reconstruction()
-    for i, c in enumerate(cameras, 1):
-        K = c.K
-        rec.add_camera_with_trivial_rig(pycolmap.Camera(model="PINHOLE", width=c.width, height=c.height,
-                                                        params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], camera_id=i))
-        image = pycolmap.Image(name=c.name, camera_id=i, image_id=i)
-        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(c.w2c[:3]))
+    rec = posed_reconstruction(cameras)
     for p, rgb in zip(points, colors):
         rec.add_point3D(np.asarray(p, dtype=np.float64), pycolmap.Track(), np.asarray(rgb, dtype=np.uint8))
     folder.mkdir(parents=True, exist_ok=True)

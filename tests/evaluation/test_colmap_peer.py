@@ -12,7 +12,7 @@ def test_peer_localizes_with_known_pose_map(synthetic_root, tmp_path):
     train = split_queries(dp.get_dataparser_outputs("train"))
     queries = split_queries(dp.get_dataparser_outputs("test"))
     out = run_peer(train, queries, tmp_path / "peer")
-    assert out["points3D"] > 30
+    assert out["points3D"] > 30 and out["map_images"] == len(train)
     results = out["results"]
     assert [r.name for r in results] == [q.name for q in queries]
     ok = [r for r in results if r.success]

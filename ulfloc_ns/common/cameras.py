@@ -5,10 +5,11 @@ query-intrinsics lines (`name MODEL W H params...`). Pixel centres at +0.5, as e
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Optional, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
+import pycolmap
 
 from .errors import UserError
 
@@ -156,3 +157,16 @@ def split_cameras(outputs) -> List[PosedCamera]:
         T[:3] = P
         cameras.append(PosedCamera(name, K, int(w), int(h), np.linalg.inv(T)))
     return cameras
+
+
+def posed_reconstruction(cameras: Sequence[PosedCamera], ids: Optional[Sequence[int]] = None) -> pycolmap.Reconstruction:
+    """A COLMAP reconstruction of posed pinhole cameras and no points: per image one PINHOLE camera, a
+    trivial rig and a trivial frame, all numbered by `ids` (default 1..n), as COLMAP's database numbers
+    the images it imports with one camera each."""
+    rec = pycolmap.Reconstruction()
+    for i, c in zip(ids or range(1, len(cameras) + 1), cameras):
+        K = c.K
+        rec.add_camera_with_trivial_rig(pycolmap.Camera(model="PINHOLE", width=c.width, height=c.height,
+                                                        params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], camera_id=i))
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=c.name, camera_id=i, image_id=i), pycolmap.Rigid3d(c.w2c[:3]))
+    return rec

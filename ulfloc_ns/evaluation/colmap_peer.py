@@ -19,7 +19,7 @@ import numpy as np
 import pycolmap
 
 from ..common.errors import UserError
-from ..common.geometry import rotmat_to_qvec
+from ..common.cameras import PosedCamera, posed_reconstruction
 from ..common.queries import Query
 from ..common.results import QueryResult
 
@@ -81,21 +81,14 @@ def _import(db_path: Path, image_dir: Path, named: Dict[str, Query], cfg: PeerCo
     return ids
 
 
-def _write_known_poses(folder: Path, db_path: Path, named: Dict[str, Query], ids: Dict[str, int]) -> None:
-    """A COLMAP text model of the training images with their known poses and no points."""
-    folder.mkdir(parents=True, exist_ok=True)
-    cams, imgs = [], []
+def _known_poses(db_path: Path, named: Dict[str, Query], ids: Dict[str, int]) -> pycolmap.Reconstruction:
+    """The training images with their known poses and no points, numbered as the database numbers them."""
     with pycolmap.Database.open(db_path) as db:
-        for name, image_id in sorted(ids.items()):
-            image = db.read_image(image_id)
-            cam = db.read_camera(image.camera_id)
-            cams.append(f"{cam.camera_id} PINHOLE {cam.width} {cam.height} " + " ".join(f"{p:.17g}" for p in cam.params))
-            T = named[name].gt_w2c
-            qt = " ".join(f"{v:.17g}" for v in (*rotmat_to_qvec(T[:3, :3]), *T[:3, 3]))
-            imgs.append(f"{image_id} {qt} {cam.camera_id} {name}\n")
-    (folder / "cameras.txt").write_text("\n".join(cams) + "\n")
-    (folder / "images.txt").write_text("".join(imgs))
-    (folder / "points3D.txt").write_text("")
+        # A fresh database gives each imported image its own camera, rig and frame, all with its id.
+        if any(db.read_image(i).camera_id != i for i in ids.values()):
+            raise RuntimeError(f"{db_path}: camera ids differ from image ids; delete the database and rerun")
+    cameras = [PosedCamera(name, named[name].K, *named[name].size, named[name].gt_w2c) for name in ids]
+    return posed_reconstruction(cameras, list(ids.values()))
 
 
 def localize_query(db: pycolmap.Database, rec: pycolmap.Reconstruction, query_id: int, q: Query,
@@ -134,7 +127,8 @@ def run_peer(train: Sequence[Query], queries: Sequence[Query], work_dir: Path, c
     """Builds the peer map from `train` (known poses) and localizes `queries`.
 
     Returns:
-        {"results": a QueryResult per query, "timing_s": {...}, "points3D": number of triangulated points}.
+        {"results": a QueryResult per query, "timing_s": {...}, "points3D": number of triangulated points,
+        "map_images": training images in the map}.
     """
     work_dir.mkdir(parents=True, exist_ok=True)
     db_path, image_dir = work_dir / "database.db", work_dir / "images"
@@ -144,9 +138,7 @@ def run_peer(train: Sequence[Query], queries: Sequence[Query], work_dir: Path, c
     t0 = time.perf_counter()
     named_train = _link_images(train, image_dir, "map")
     ids = _import(db_path, image_dir, named_train, cfg)
-    _write_known_poses(work_dir / "known_poses", db_path, named_train, ids)
-    rec = pycolmap.triangulate_points(pycolmap.Reconstruction(work_dir / "known_poses"), db_path, image_dir,
-                                      work_dir / "sparse")
+    rec = pycolmap.triangulate_points(_known_poses(db_path, named_train, ids), db_path, image_dir, work_dir / "sparse")
     timing["mapping"] = time.perf_counter() - t0
     t1 = time.perf_counter()
     named_q = _link_images(queries, image_dir, "query")
@@ -156,4 +148,4 @@ def run_peer(train: Sequence[Query], queries: Sequence[Query], work_dir: Path, c
         for name, q in named_q.items():
             results.append(localize_query(db, rec, q_ids[name], q, cfg))
     timing["localization"] = time.perf_counter() - t1
-    return {"results": results, "timing_s": timing, "points3D": rec.num_points3D()}
+    return {"results": results, "timing_s": timing, "points3D": rec.num_points3D(), "map_images": rec.num_reg_images()}
