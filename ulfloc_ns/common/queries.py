@@ -54,6 +54,11 @@ class Query:
 
     _ahead: Optional[Future] = field(default=None, repr=False, compare=False)
 
+    @classmethod
+    def invalid(cls, name: str, path: Optional[Path], error: str) -> "Query":
+        """A query that fails with `error` before its image is read (it keeps its place in the outputs)."""
+        return cls(name, path, np.eye(3), (0, 0), error=error)
+
     def read_ahead(self, executor: Executor) -> None:
         """Starts reading, decoding and undistorting in `executor`; the next `load` waits for it."""
         self._ahead = executor.submit(self._read)

@@ -152,7 +152,7 @@ class Localizer:
             camera = Camera.from_hloc(camera) if isinstance(camera, str) else camera
             K, dist = camera.calibration()
         except UserError as e:
-            return Query(name, path, np.eye(3), (0, 0), error=str(e))
+            return Query.invalid(name, path, str(e))
         return Query(name, path, K, (camera.width, camera.height), dist,
                      image=image if path is None else None)
 

@@ -6,7 +6,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import List
 
-import numpy as np
 from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
 
 from ..common.cameras import parse_intrinsics_line, split_cameras
@@ -48,7 +47,7 @@ def folder_queries(folder: Path, intrinsics: Path) -> List[Query]:
             q = Query(name, folder / name, K, (W, H), dist)
         except UserError as e:
             name = line.split()[0]
-            q = Query(name, folder / name, np.eye(3), (0, 0), error=str(e))
+            q = Query.invalid(name, folder / name, str(e))
         if name in seen:
             raise UserError(f"{where}: {name!r} is listed again (first on line {seen[name]})")
         seen[name] = n
@@ -58,7 +57,7 @@ def folder_queries(folder: Path, intrinsics: Path) -> List[Query]:
     for path in sorted(folder.rglob("*")):
         name = str(path.relative_to(folder))
         if path.suffix.lower() in IMAGE_SUFFIXES and name not in seen:
-            queries.append(Query(name, path, np.eye(3), (0, 0), error=f"{intrinsics}: no line for {path}"))
+            queries.append(Query.invalid(name, path, f"{intrinsics}: no line for {path}"))
     for i, q in enumerate(queries):
         q.index = i
     return queries
