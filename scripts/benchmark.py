@@ -28,6 +28,8 @@ from ulfloc_ns.common.results import write_json
 from ulfloc_ns.dataparsers.cambridge import CambridgeDataParserConfig
 from ulfloc_ns.dataparsers.posed_colmap import PosedColmapDataParserConfig
 from ulfloc_ns.dataparsers.rgbd_scenes import SevenScenesDataParserConfig, TwelveScenesDataParserConfig
+from ulfloc_ns.localization.align import AlignConfig
+from ulfloc_ns.localization.refine import RefineConfig
 
 Stage = Literal["train", "landmarks", "localize", "consistency", "peer", "throughput", "train-speed"]
 Parser = Union[  # tyro subcommands, named as in ns-train
@@ -40,13 +42,14 @@ Parser = Union[  # tyro subcommands, named as in ns-train
 LANDMARK_VARIANTS = {"kc-gwff": ("kc", "gwff"), "random-gwff": ("random", "gwff"), "fps-gwff": ("fps", "gwff"),
                      "kc-mean": ("kc", "mean")}
 # name -> (landmark variant, render-and-match rounds, LGCV, direct-alignment rounds); the first is the
-# method with ns-localize's defaults, "paper" the paper's pipeline (no direct alignment).
-LOCALIZE_VARIANTS = {"ulfloc": ("kc-gwff", 1, True, 3), "paper": ("kc-gwff", 1, True, 0),
-                     "align-only": ("kc-gwff", 0, True, 3), "coarse-only": ("kc-gwff", 0, True, 0),
-                     "paper-iters-3": ("kc-gwff", 3, True, 0), "no-lgcv": ("kc-gwff", 1, False, 3),
-                     "random-gwff": ("random-gwff", 1, True, 3), "fps-gwff": ("fps-gwff", 1, True, 3),
-                     "kc-mean": ("kc-mean", 1, True, 3)}
-
+# method with ns-localize's defaults, "paper" the paper's pipeline (1 round, no direct alignment); the
+# ablations change one thing of the method each.
+_ROUNDS, _ALIGN = RefineConfig().iters, AlignConfig().rounds
+LOCALIZE_VARIANTS = {"ulfloc": ("kc-gwff", _ROUNDS, True, _ALIGN), "paper": ("kc-gwff", 1, True, 0),
+                     "align-only": ("kc-gwff", 0, True, _ALIGN), "coarse-only": ("kc-gwff", 0, True, 0),
+                     "paper-iters-3": ("kc-gwff", 3, True, 0), "no-lgcv": ("kc-gwff", _ROUNDS, False, _ALIGN),
+                     "random-gwff": ("random-gwff", _ROUNDS, True, _ALIGN), "fps-gwff": ("fps-gwff", _ROUNDS, True, _ALIGN),
+                     "kc-mean": ("kc-mean", _ROUNDS, True, _ALIGN)}
 
 @dataclass
 class Benchmark:
@@ -315,7 +318,7 @@ def stage_peer(b: Benchmark, res: Results) -> None:
     queries = split_queries(dp.get_dataparser_outputs("test"))
     out = run_peer(train, queries, b.out / "peer")
     summary = summarize_results(out["results"], b.thresholds, b.scene_units)
-    summary.update(timing_s=out["timing_s"], points3D=out["points3D"], machine="cpu (pycolmap)",
+    summary.update(timing_s=out["timing_s"], points3D=out["points3D"], map_images=out["map_images"], machine="cpu (pycolmap)",
                    queries_per_second=len(queries) / out["timing_s"]["localization"])
     write_json(b.out / "peer" / "results.json", [r.to_json() for r in out["results"]])
     res.put(summary, "peer")

@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from ulfloc_ns.localization.lgcv import lgcv
-from ulfloc_ns.localization.pnp import count_inliers, solve_pnp
+from ulfloc_ns.localization.pnp import count_inliers, msac_cost, solve_pnp
 from ulfloc_ns.common.geometry import qvec_to_rotmat
 
 
@@ -49,3 +49,13 @@ def test_pnp_recovers_exact_pose():
     assert np.abs(res.w2c - T).max() < 1e-6
     assert count_inliers(res.w2c, uv, X, K, 1.0) == 200
     assert solve_pnp(uv[:3], X[:3], K, 640, 480, 2.0) is None
+    # The robust cost: ~0 for the pose, each outlier capped at the threshold squared, and a point behind
+    # the camera an outlier too.
+    noisy = uv + rng.normal(scale=0.5, size=uv.shape)
+    noisy[:20] += 100.0
+    assert msac_cost(T, uv, X, K, 2.0) < 1e-12
+    cost = msac_cost(T, noisy, X, K, 2.0)
+    assert abs(cost - (0.1 * 4.0 + 0.9 * np.mean(np.minimum(np.sum((noisy[20:] - uv[20:]) ** 2, axis=1), 4.0)))) < 1e-9
+    flipped = T.copy()
+    flipped[:3, 3] -= [0, 0, 20]  # every point behind the camera
+    assert msac_cost(flipped, uv, X, K, 2.0) == 4.0 and count_inliers(flipped, uv, X, K, 2.0) == 0

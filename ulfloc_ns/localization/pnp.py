@@ -34,9 +34,21 @@ def solve_pnp(p2d: np.ndarray, p3d: np.ndarray, K: np.ndarray, width: int, heigh
     return PnPResult(T, inliers, int(inliers.sum()))
 
 
-def count_inliers(w2c: np.ndarray, p2d: np.ndarray, p3d: np.ndarray, K: np.ndarray, max_reproj: float) -> int:
-    """Correspondences that a pose reprojects within `max_reproj` pixels (points in front only)."""
+def reprojection_errors(w2c: np.ndarray, p2d: np.ndarray, p3d: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """[N] pixel distances between [N,2] pixels and the reprojections of [N,3] points; inf behind the camera."""
     cam = p3d @ w2c[:3, :3].T + w2c[:3, 3]
     z = cam[:, 2]
     uv = (cam @ K.T)[:, :2] / np.maximum(z, 1e-12)[:, None]
-    return int(((z > 0) & (np.linalg.norm(uv - p2d, axis=1) <= max_reproj)).sum())
+    return np.where(z > 0, np.linalg.norm(uv - p2d, axis=1), np.inf)
+
+
+def count_inliers(w2c: np.ndarray, p2d: np.ndarray, p3d: np.ndarray, K: np.ndarray, max_reproj: float) -> int:
+    """Correspondences that a pose reprojects within `max_reproj` pixels (points in front only)."""
+    return int((reprojection_errors(w2c, p2d, p3d, K) <= max_reproj).sum())
+
+
+def msac_cost(w2c: np.ndarray, p2d: np.ndarray, p3d: np.ndarray, K: np.ndarray, max_reproj: float) -> float:
+    """Mean truncated squared reprojection error (MSAC, the score poselib's LO-RANSAC minimises), in px^2."""
+    if len(p2d) == 0:
+        return float(max_reproj**2)
+    return float(np.mean(np.minimum(reprojection_errors(w2c, p2d, p3d, K), max_reproj) ** 2))

@@ -2,9 +2,9 @@
 
 Render-and-match (the paper's dense stage): render RGB + depth at the current pose, match dense
 features of render and query (`dense.py`), lift the render's pixels with its depth, PnP again. A
-round's pose replaces the current one only when, on that round's correspondences, it has at least as
-many inliers as the current pose. Its matches live on a 1/8 grid with learned sub-cell offsets, which
-leaves errors of a few tenths of a pixel.
+round's pose replaces the current one only when, on that round's correspondences, its robust (MSAC)
+reprojection cost is at most the current pose's. Its matches live on a 1/8 grid with learned sub-cell
+offsets, which leaves errors of a few tenths of a pixel.
 
 Direct alignment (`align.py`) then starts from whichever of the coarse and render-and-match poses a
 render fits best on held-out pixels, and aligns the render to the query photometrically.
@@ -25,13 +25,15 @@ from ..common.geometry import SimilarityTransform, nearest_rotation, pose_error,
 from ..common.timing import Stopwatch
 from .align import AlignConfig, align
 from .dense import DenseMatchConfig, dense_matches, lift
-from .pnp import count_inliers, solve_pnp
+from .pnp import count_inliers, msac_cost, solve_pnp
 
 
 @dataclass
 class RefineConfig:
-    iters: int = 1
-    """Render-and-match rounds."""
+    iters: int = 2
+    """Render-and-match rounds (the first one that is not kept ends them). A second round, rendered at the
+    first one's pose, takes the final error from 0.77x/0.42x to 0.61x/0.36x the coarse one on the CPU demo
+    map and fox x8's recall at 0.01 units / 1 deg from 33 to 56 % (docs/benchmarks.md, session 7)."""
     long_edge: int = 640
     """Working resolution of render-and-match (sides rounded to multiples of 32). Smaller queries are
     enlarged and the map rendered at this size: the 1/8 matching grid errs by a few pixels whatever the
@@ -94,10 +96,14 @@ class Refiner:
         with watch("pnp"):
             res = solve_pnp(p2d, p3d, K, W, H, thr, max_iterations=1000, min_iterations=100)
             stats["previous_pose_inliers"] = count_inliers(pose, p2d, p3d, K, thr)
+            stats["previous_pose_cost"] = msac_cost(pose, p2d, p3d, K, thr)
         stats["inliers"] = 0 if res is None else res.num_inliers
-        stats["accepted"] = res is not None and res.num_inliers >= max(self.cfg.min_inliers, stats["previous_pose_inliers"])
+        # Inlier counts tie when the threshold is loose (2,547 against 2,549 on the demo map, for a pose
+        # 30 % closer to the truth): the robust cost that PnP minimises decides instead.
+        stats["accepted"] = False
         if res is not None:
-            stats["pose_w2c"] = res.w2c.tolist()
+            stats["pose_w2c"], stats["cost"] = res.w2c.tolist(), msac_cost(res.w2c, p2d, p3d, K, thr)
+            stats["accepted"] = res.num_inliers >= self.cfg.min_inliers and stats["cost"] <= stats["previous_pose_cost"]
         return (res.w2c if stats["accepted"] else None), stats, (p2d, p3d, thr)
 
     def render_and_match(self, pose: np.ndarray, image: torch.Tensor, K: np.ndarray, watch: Optional[Stopwatch] = None):
@@ -113,7 +119,9 @@ class Refiner:
         for _ in range(self.cfg.iters):
             new, stats, matches = self.match_once(pose, fq, K, W, H, watch)
             rounds.append(stats)
-            pose = new if new is not None else pose
+            if new is None:
+                break  # a round from the same pose would render, match and solve the same again
+            pose = new
         return pose, rounds, matches
 
     def align(self, image: torch.Tensor, K: np.ndarray, poses: List[np.ndarray]) -> Tuple[np.ndarray, dict]:
