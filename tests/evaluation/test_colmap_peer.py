@@ -19,5 +19,6 @@ def test_peer_localizes_with_known_pose_map(synthetic_root, tmp_path):
     # 160x120 images give SIFT only a few dozen features each: some queries fail, each with its reason.
     assert all(r.failure and r.failure_kind and r.pose_w2c is None for r in results if not r.success)
     assert any(r.error[0] < 0.05 and r.error[1] < 2.0 for r in ok)
-    for r in ok:  # the pose is in the dataset frame: its error agrees with the ground truth it carries
-        assert np.isclose(np.linalg.norm(np.linalg.inv(r.pose_w2c)[:3, 3] - np.linalg.inv(r.gt_w2c)[:3, 3]), r.error[0])
+    for r in ok:  # the pose is in the dataset frame: its error agrees with the ground truth it carries (to
+        # 1e-6: the split's poses went through float32, so -R^T t and the inverse differ by ~1e-7)
+        assert abs(np.linalg.norm(np.linalg.inv(r.pose_w2c)[:3, 3] - np.linalg.inv(r.gt_w2c)[:3, 3]) - r.error[0]) < 1e-6
