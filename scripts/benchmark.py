@@ -51,6 +51,7 @@ LOCALIZE_VARIANTS = {"ulfloc": ("kc-gwff", _ROUNDS, True, _ALIGN), "paper": ("kc
                      "random-gwff": ("random-gwff", _ROUNDS, True, _ALIGN), "fps-gwff": ("fps-gwff", _ROUNDS, True, _ALIGN),
                      "kc-mean": ("kc-mean", _ROUNDS, True, _ALIGN)}
 
+
 @dataclass
 class Benchmark:
     dataparser: Parser
