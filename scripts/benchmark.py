@@ -29,6 +29,7 @@ from ulfloc_ns.dataparsers.cambridge import CambridgeDataParserConfig
 from ulfloc_ns.dataparsers.posed_colmap import PosedColmapDataParserConfig
 from ulfloc_ns.dataparsers.rgbd_scenes import SevenScenesDataParserConfig, TwelveScenesDataParserConfig
 from ulfloc_ns.localization.align import AlignConfig
+from ulfloc_ns.localization.references import ReferenceConfig, References
 from ulfloc_ns.localization.refine import RefineConfig
 
 Stage = Literal["train", "landmarks", "localize", "consistency", "peer", "throughput", "train-speed"]
@@ -41,15 +42,17 @@ Parser = Union[  # tyro subcommands, named as in ns-train
 # name -> (sampling, fusion); the first is the method, the others are the paper's ablations.
 LANDMARK_VARIANTS = {"kc-gwff": ("kc", "gwff"), "random-gwff": ("random", "gwff"), "fps-gwff": ("fps", "gwff"),
                      "kc-mean": ("kc", "mean")}
-# name -> (landmark variant, render-and-match rounds, LGCV, direct-alignment rounds); the first is the
-# method with ns-localize's defaults, "paper" the paper's pipeline (1 round, no direct alignment); the
-# ablations change one thing of the method each.
-_ROUNDS, _ALIGN = RefineConfig().iters, AlignConfig().rounds
-LOCALIZE_VARIANTS = {"ulfloc": ("kc-gwff", _ROUNDS, True, _ALIGN), "paper": ("kc-gwff", 1, True, 0),
-                     "align-only": ("kc-gwff", 0, True, _ALIGN), "coarse-only": ("kc-gwff", 0, True, 0),
-                     "paper-iters-3": ("kc-gwff", 3, True, 0), "no-lgcv": ("kc-gwff", _ROUNDS, False, _ALIGN),
-                     "random-gwff": ("random-gwff", _ROUNDS, True, _ALIGN), "fps-gwff": ("fps-gwff", _ROUNDS, True, _ALIGN),
-                     "kc-mean": ("kc-mean", _ROUNDS, True, _ALIGN)}
+# name -> (landmark variant, render-and-match rounds, LGCV, direct-alignment rounds, training views of the
+# epipolar refinement); the first is the method with ns-localize's defaults, "paper" the paper's pipeline
+# (1 round, nothing after it); the ablations change one thing of the method each.
+_ROUNDS, _ALIGN, _VIEWS = RefineConfig().iters, AlignConfig().rounds, ReferenceConfig().views
+LOCALIZE_VARIANTS = {"ulfloc": ("kc-gwff", _ROUNDS, True, _ALIGN, _VIEWS), "paper": ("kc-gwff", 1, True, 0, 0),
+                     "no-references": ("kc-gwff", _ROUNDS, True, _ALIGN, 0),
+                     "align-only": ("kc-gwff", 0, True, _ALIGN, 0), "coarse-only": ("kc-gwff", 0, True, 0, 0),
+                     "paper-iters-3": ("kc-gwff", 3, True, 0, 0), "no-lgcv": ("kc-gwff", _ROUNDS, False, _ALIGN, _VIEWS),
+                     "random-gwff": ("random-gwff", _ROUNDS, True, _ALIGN, _VIEWS),
+                     "fps-gwff": ("fps-gwff", _ROUNDS, True, _ALIGN, _VIEWS),
+                     "kc-mean": ("kc-mean", _ROUNDS, True, _ALIGN, _VIEWS)}
 
 
 @dataclass
@@ -209,16 +212,18 @@ def stage_localize(b: Benchmark, res: Results, tm) -> None:
     queries = split_queries(tm.split_outputs("test"))
     extractors = {}  # one per feature type: every variant uses the same weights
     variants = {k: LOCALIZE_VARIANTS[k] for k in b.variants}
-    for name, (lm_name, iters, use_lgcv, align_rounds) in variants.items():
+    for name, (lm_name, iters, use_lgcv, align_rounds, views) in variants.items():
         if res.get("localize", name) is not None:
             continue
         lm = Landmarks.load(b.out / "landmarks" / f"{lm_name}.pt")
         cfg = LocalizeConfig()
         cfg.refine.iters, cfg.refine.dense.use_lgcv, cfg.refine.align.rounds = iters, use_lgcv, align_rounds
+        cfg.refine.references.views = views
         features = lm.info.get("features", "xfeat")
         if features not in extractors:
             extractors[features] = load_extractor(features, cfg.num_keypoints, device=b.device)
-        loc = Localizer(lm, extractors[features], cfg, tm.model, tm.frame)
+        loc = Localizer(lm, extractors[features], cfg, tm.model, tm.frame,
+                        references=References.of_map(tm, cfg.refine.references, b.device))
         loc.localize(queries[0])  # warm-up (kernels, cuDNN autotuning) outside the timing
         out_dir = b.out / "loc" / name
         path = b.out / "landmarks" / f"{lm_name}.pt"
@@ -229,7 +234,7 @@ def stage_localize(b: Benchmark, res: Results, tm) -> None:
 
         summary = timed(b.device, run)
         summary["queries_per_second"] = len(queries) / summary["seconds"]
-        summary.update(landmarks=lm_name, refine_iters=iters, lgcv=use_lgcv, align_rounds=align_rounds)
+        summary.update(landmarks=lm_name, refine_iters=iters, lgcv=use_lgcv, align_rounds=align_rounds, reference_views=views)
         res.put(summary, "localize", name)
 
 
@@ -357,7 +362,7 @@ def markdown(res: Results, b: Benchmark) -> str:
     for name, s in d.get("localize", {}).items():
         recall_keys = recall_keys or list((s.get("final") or {}).get("recall", {}))
         label = (f"{name} ({s['landmarks']}, {s['refine_iters']} R&M, LGCV {'on' if s['lgcv'] else 'off'}, "
-                 f"{s.get('align_rounds', 0)} align)")
+                 f"{s.get('align_rounds', 0)} align, {s.get('reference_views', 0)} reference views)")
         stage_ms = ", ".join(f"{k} {1000 * v:.0f}" for k, v in s.get("seconds_per_stage", {}).items())
         rows.append([label, f"{s['num_localized']}/{s['num_queries']}", *_accuracy_cells(s.get("coarse")),
                      *_accuracy_cells(s.get("final")), f"{s['queries_per_second']:.2f}", stage_ms or "-",

@@ -77,7 +77,8 @@ def test_outputs_round_trip_and_resume(localized):
     assert set(poses) == {r["name"] for r in ok}
     for r in ok:
         assert np.abs(poses[r["name"]] - np.array(r["pose_w2c"])).max() < 1e-9
-        assert {"coarse", "render_and_match", "align"} <= set(r["stages"]) and r["stages"]["align"]["stopped"]
+        assert {"coarse", "render_and_match", "align", "references"} <= set(r["stages"]) and r["stages"]["align"]["stopped"]
+        assert len(r["stages"]["references"]["views"]) == 5 and r["stages"]["references"]["stopped"]
     assert all(r["failure"] and r["failure_kind"] for r in results if not r["success"])  # failures say why, no pose
     run_json = json.loads((run / "run.json").read_text())
     assert run_json["settings"]["refine"]["iters"] == 2 and len(run_json["landmarks"]["sha256"]) == 64

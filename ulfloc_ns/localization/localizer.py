@@ -31,6 +31,7 @@ from ..features import Extractor
 from ..landmarks.io import Landmarks
 from .coarse import match_landmarks
 from .pnp import solve_pnp
+from .references import References
 from .refine import RefineConfig, Refiner
 
 
@@ -64,16 +65,18 @@ class Coarse:
 
 class Localizer:
     def __init__(self, landmarks: Landmarks, extractor: Extractor, cfg: LocalizeConfig, model=None,
-                 frame: Optional[SimilarityTransform] = None, pictures: Optional[Path] = None):
+                 frame: Optional[SimilarityTransform] = None, pictures: Optional[Path] = None,
+                 references: Optional[References] = None):
         """`model` (an UlflocModel, or anything with its `render`) and `frame` (dataset -> model
-        transform) are needed for refinement; `pictures` is a folder for per-query PNGs."""
+        transform) are needed for refinement; `references` (the training views) for its last stage;
+        `pictures` is a folder for per-query PNGs."""
         if landmarks.descriptors.shape[1] != extractor.dim:
             raise UserError(f"the landmarks have {landmarks.descriptors.shape[1]}-D descriptors, {extractor.name} "
                             f"gives {extractor.dim}-D: localize with the extractor the landmarks were built with")
         if model is None and (cfg.refine.iters > 0 or cfg.refine.align.rounds > 0):
             raise UserError("refinement needs the map: pass the model, or set refine.iters and refine.align.rounds to 0")
         self.cfg, self.extractor, self.pictures = cfg, extractor, pictures
-        self.refiner = Refiner(model, frame, extractor, cfg.refine) if model is not None else None
+        self.refiner = Refiner(model, frame, extractor, cfg.refine, references) if model is not None else None
         self.lm_xyz = landmarks.xyz.double().numpy()
         self.lm_desc = landmarks.descriptors.to(extractor.device).float()
         self.long_edge = landmarks.info.get("long_edge")  # queries are detected at the map's resolution
@@ -132,7 +135,9 @@ class Localizer:
     @classmethod
     def from_map(cls, tm, landmarks: Union[str, Path], settings: Optional[LocalizeConfig] = None,
                  superpoint_weights: Optional[Path] = None, pictures: Optional[Path] = None) -> "Localizer":
-        """The localizer of a loaded `TrainedMap` (ulfloc_ns.loading) and its landmark file, on the map's device."""
+        """The localizer of a loaded `TrainedMap` (ulfloc_ns.loading) and its landmark file, on the map's device.
+        The epipolar refinement reads the map's training images; without its dataset it is left out,
+        with a warning."""
         from ..features import load_extractor
         from ..loading import load_landmarks
 
@@ -140,7 +145,8 @@ class Localizer:
         lm = load_landmarks(Path(landmarks), tm)
         extractor = load_extractor(lm.info.get("features", "xfeat"), settings.num_keypoints, superpoint_weights,
                                    str(tm.model.device))
-        return cls(lm, extractor, settings, tm.model, tm.frame, pictures)
+        references = References.of_map(tm, settings.refine.references, extractor.device)
+        return cls(lm, extractor, settings, tm.model, tm.frame, pictures, references)
 
     @staticmethod
     def _query(image: Union[np.ndarray, str, Path], camera: Optional[Union[Camera, str]], name: Optional[str]) -> Query:

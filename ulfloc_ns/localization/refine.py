@@ -8,6 +8,9 @@ offsets, which leaves errors of a few tenths of a pixel.
 
 Direct alignment (`align.py`) then starts from whichever of the coarse and render-and-match poses a
 render fits best on held-out pixels, and aligns the render to the query photometrically.
+
+Last, the epipolar refinement (`references.py`) matches the query with the real training images nearest
+its pose and moves the pose onto the matches' epipolar lines: past the map's precision.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from ..common.timing import Stopwatch
 from .align import AlignConfig, align
 from .dense import DenseMatchConfig, dense_matches, lift
 from .pnp import count_inliers, msac_cost, solve_pnp
+from .references import ReferenceConfig, References
 
 
 @dataclass
@@ -45,16 +49,21 @@ class RefineConfig:
     """Fewest PnP inliers for a render-and-match round's pose."""
     dense: DenseMatchConfig = field(default_factory=DenseMatchConfig)
     align: AlignConfig = field(default_factory=AlignConfig)
-    """The final direct alignment (after the render-and-match rounds)."""
+    """Direct alignment (after the render-and-match rounds)."""
+    references: ReferenceConfig = field(default_factory=ReferenceConfig)
+    """The final epipolar refinement against the training images (needs render-and-match)."""
     background: float = 0.5
     """Grey level behind the render (uncovered pixels never match: their cells are masked)."""
 
 
 class Refiner:
-    def __init__(self, model, frame: SimilarityTransform, extractor: Extractor, cfg: RefineConfig):
+    def __init__(self, model, frame: SimilarityTransform, extractor: Extractor, cfg: RefineConfig,
+                 references: Optional[References] = None):
         """`model` renders the map like `UlflocModel.render` (model-frame OpenCV viewmats); `frame` maps
-        dataset poses and points to the model's frame."""
+        dataset poses and points to the model's frame; `references`, the training views, enable the
+        epipolar refinement."""
         self.model, self.frame, self.extractor, self.cfg = model, frame, extractor, cfg
+        self.references = references if cfg.references.views > 0 else None
 
     def working_size(self, W: int, H: int) -> Tuple[int, int]:
         """Render-and-match resolution: long edge `long_edge`, sides multiples of 32."""
@@ -172,4 +181,11 @@ class Refiner:
                 if support[0] < self.cfg.align.min_match_support * support[1]:
                     pose, stats["stopped"] = before, stats["stopped"] + "; undone: contradicts the matches"
             out["align"] = {**stats, "moved": pose_error(pose, before), "seconds": time.perf_counter() - t0}
+        if self.references is not None and matches is not None:
+            t0 = time.perf_counter()
+            before = pose
+            pixels = (image.permute(1, 2, 0) * 255).round().byte().cpu().numpy()
+            with watch("references"):
+                pose, stats = self.references.refine(pose, pixels, K, matches)
+            out["references"] = {**stats, "moved": pose_error(pose, before), "seconds": time.perf_counter() - t0}
         return pose, out, None
