@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 import ulfloc_ns
 from ulfloc_ns.common.geometry import pose_error
@@ -33,3 +34,16 @@ def test_localize_one_image_from_a_run(localized, synthetic_root):
     assert not bad.success and bad.failure_kind == "input" and "focal lengths must be positive" in bad.failure
     small = loc.localize(pixels[:60], line)
     assert not small.success and "the image is 160x60" in small.failure
+
+
+def test_a_run_without_its_training_images_localizes_without_the_last_stage(localized, synthetic_root, tmp_path):
+    """The run folder moved to a machine without the dataset: the epipolar refinement (it reads the
+    training images) is left out with a warning, and queries still get render-and-match's poses."""
+    from ulfloc_ns.loading import load_map
+
+    config, lm, _, _, command = localized
+    with pytest.warns(UserWarning, match="no epipolar refinement.*the data folder does not exist"):
+        loc = ulfloc_ns.Localizer.from_map(load_map(config, "cpu", data=tmp_path / "gone"), lm, command.settings)
+    line = " ".join((synthetic_root / "sparse" / "0" / "cameras.txt").read_text().split()[1:])
+    result = loc.localize(synthetic_root / "images" / "frame_0005.png", line)
+    assert result.success and "align" in result.stages and "references" not in result.stages
