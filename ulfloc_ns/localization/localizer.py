@@ -55,12 +55,15 @@ class LocalizeConfig:
 
 @dataclass
 class Coarse:
-    """The coarse stage's outcome: the pose (None on failure), its stats and inlier keypoints [N,2]."""
+    """The coarse stage's outcome: the pose (None on failure), its stats, inlier keypoints [N,2] and, on
+    success, their landmarks [N,3] and the RANSAC threshold in pixels."""
 
     pose: Optional[np.ndarray]
     stats: dict
     keypoints: np.ndarray
     failure: Optional[Tuple[str, str]] = None  # (kind, why)
+    points: Optional[np.ndarray] = None
+    threshold: float = 0.0
 
 
 class Localizer:
@@ -95,8 +98,9 @@ class Localizer:
             qi, li = match_landmarks(kp.descriptors, self.lm_desc, self.cfg.match_threshold, self.cfg.mutual)
             p2d, ids = kp.keypoints[qi].double().cpu().numpy(), li.cpu().numpy()
         stats["matches"] = len(qi)
+        thr = self.cfg.coarse_reproj * max(W, H) / 640
         with watch("pnp"):
-            res = solve_pnp(p2d, self.lm_xyz[ids], K, W, H, self.cfg.coarse_reproj * max(W, H) / 640)
+            res = solve_pnp(p2d, self.lm_xyz[ids], K, W, H, thr)
         stats["inliers"] = 0 if res is None else res.num_inliers
         if res is None:
             return Coarse(None, stats, none, ("coarse", f"coarse PnP failed on {len(qi)} matches"))
@@ -111,7 +115,7 @@ class Localizer:
         if stats["spread"] < self.cfg.min_spread:
             return Coarse(None, stats, inl, ("support", f"coarse PnP: the inliers cover {100 * stats['spread']:.1f} % "
                                                         f"of the image < {100 * self.cfg.min_spread:g} %"))
-        return Coarse(res.w2c, stats, inl)
+        return Coarse(res.w2c, stats, inl, points=self.lm_xyz[ids[res.inliers]], threshold=thr)
 
     @classmethod
     def from_run(cls, config: Union[str, Path], landmarks: Optional[Union[str, Path]] = None,
@@ -194,7 +198,7 @@ class Localizer:
             return
         out.coarse_w2c = pose = coarse.pose
         if self.refiner is not None:
-            pose, stages, failure = self.refiner.refine(pose, image, K, watch)
+            pose, stages, failure = self.refiner.refine(pose, image, K, watch, (coarse.keypoints, coarse.points, coarse.threshold))
             out.stages.update(stages)
             if failure is not None:
                 out.failure_kind, out.failure = "refinement", failure

@@ -7,10 +7,10 @@ views nearest its pose, and the pose is solved for that puts every match on its 
 (Sampson distance, Cauchy loss, Levenberg-Marquardt from the refined pose). No depth enters, so the
 map's geometry errors do not either. Epipolar lines leave one thing open: where the camera sits along
 the line of references that lie on one line with it (a camera path). Render-and-match's 2D-3D
-correspondences fill it, with a small weight.
+correspondences (the coarse PnP's inliers when render-and-match is off) fill it, with a small weight.
 
 Convergence rule: every `holdout`-th match stays out of the solve; the new pose is kept only when those
-matches' robust cost is lower there than at the starting pose and it explains render-and-match's
+matches' robust cost is lower there than at the starting pose and it explains those 2D-3D
 correspondences about as well as the starting pose does.
 """
 
@@ -56,7 +56,7 @@ class ReferenceConfig:
     max_evaluations: int = 200
     """Residual evaluations of the solve at most."""
     min_match_support: float = 0.8
-    """The new pose is undone when it is an inlier of fewer than this fraction of the render-and-match
+    """The new pose is undone when it is an inlier of fewer than this fraction of the 2D-3D
     correspondences that the starting pose explains."""
     cache_views: int = 64
     """Training views whose features are kept in memory (least recently used go first)."""
@@ -218,8 +218,9 @@ def solve(pose: np.ndarray, K: np.ndarray, W: int, H: int, views: ViewMatches,
 
     Args:
         views: the query's matches with training views.
-        matches: render-and-match's correspondences (query pixels [M,2], points [M,3], RANSAC threshold
-            in pixels), which weigh in with `map_weight` and judge the result.
+        matches: render-and-match's correspondences, or the coarse PnP's inliers when render-and-match
+            is off (query pixels [M,2], points [M,3], RANSAC threshold in pixels), which weigh in with
+            `map_weight` and judge the result.
     Returns:
         the pose (the starting one when the solve is not kept) and the stage's stats.
     """
@@ -255,7 +256,7 @@ def solve(pose: np.ndarray, K: np.ndarray, W: int, H: int, views: ViewMatches,
         stats["stopped"] = "undone: the held-out matches fit the new pose no better"
         return pose, stats
     if support[0] < cfg.min_match_support * support[1]:
-        stats["stopped"] = "undone: contradicts render-and-match's correspondences"
+        stats["stopped"] = "undone: contradicts the 2D-3D correspondences"
         return pose, stats
     stats["stopped"] = "converged" if sol.status > 0 else "evaluation limit"
     return new, stats

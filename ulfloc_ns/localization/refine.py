@@ -51,7 +51,7 @@ class RefineConfig:
     align: AlignConfig = field(default_factory=AlignConfig)
     """Direct alignment (after the render-and-match rounds)."""
     references: ReferenceConfig = field(default_factory=ReferenceConfig)
-    """The final epipolar refinement against the training images (needs render-and-match)."""
+    """The final epipolar refinement against the training images."""
     background: float = 0.5
     """Grey level behind the render (uncovered pixels never match: their cells are masked)."""
 
@@ -145,9 +145,11 @@ class Refiner:
         view, stats = align(lambda v: self.render_view(v, Ka, Wa, Ha), query, Ka, views, self.cfg.align)
         return nearest_rotation(self.frame.viewmat_to_dataset(view.double().cpu()).numpy()), stats
 
-    def refine(self, pose: np.ndarray, image: torch.Tensor, K: np.ndarray,
-               watch: Optional[Stopwatch] = None) -> Tuple[np.ndarray, dict, Optional[str]]:
-        """Both stages from a coarse pose (dataset w2c) for an image [3,H,W] in [0,1] with pinhole K.
+    def refine(self, pose: np.ndarray, image: torch.Tensor, K: np.ndarray, watch: Optional[Stopwatch] = None,
+               coarse_matches: Optional[Tuple[np.ndarray, np.ndarray, float]] = None) -> Tuple[np.ndarray, dict, Optional[str]]:
+        """The stages from a coarse pose (dataset w2c) for an image [3,H,W] in [0,1] with pinhole K.
+        `coarse_matches` (the coarse PnP's inlier pixels [N,2], landmarks [N,3] and threshold) stand in
+        for render-and-match's correspondences in the epipolar refinement when render-and-match is off.
 
         Returns:
             the refined pose; per stage its stats, how far it moved the pose (distance, degrees) and its
@@ -181,6 +183,7 @@ class Refiner:
                 if support[0] < self.cfg.align.min_match_support * support[1]:
                     pose, stats["stopped"] = before, stats["stopped"] + "; undone: contradicts the matches"
             out["align"] = {**stats, "moved": pose_error(pose, before), "seconds": time.perf_counter() - t0}
+        matches = matches if matches is not None else coarse_matches
         if self.references is not None and matches is not None:
             t0 = time.perf_counter()
             before = pose
