@@ -43,7 +43,7 @@ Parser = Union[  # tyro subcommands, named as in ns-train
 LANDMARK_VARIANTS = {"kc-gwff": ("kc", "gwff"), "random-gwff": ("random", "gwff"), "fps-gwff": ("fps", "gwff"),
                      "kc-mean": ("kc", "mean")}
 # name -> (landmark variant, render-and-match rounds, LGCV, direct-alignment rounds, training views of the
-# epipolar refinement); the first is the method with ns-localize's defaults, "paper" the paper's pipeline
+# reference-view refinement); the first is the method with ns-localize's defaults, "paper" the paper's pipeline
 # (1 round, nothing after it); the ablations change one thing of the method each.
 _ROUNDS, _ALIGN, _VIEWS = RefineConfig().iters, AlignConfig().rounds, ReferenceConfig().views
 LOCALIZE_VARIANTS = {"ulfloc": ("kc-gwff", _ROUNDS, True, _ALIGN, _VIEWS), "paper": ("kc-gwff", 1, True, 0, 0),

@@ -4,9 +4,9 @@
 # 1. `ns-localize demo` on the GPU (3,000 steps): the whole pipeline's CUDA paths in about a minute,
 #    before the long runs need them; 2. scripts/benchmark.py on fox (x2: .data/fox2) and on the real
 #    7-Scenes redkitchen subset (.data/redkitchen, from scripts/slim_7scenes.py), the method (ns-localize
-#    defaults), the same without the epipolar refinement and the paper's pipeline first, with, on fox,
-#    queries/s of the pipelined loop (0/1/3 render-and-match rounds x 1/4/16 workers) and stock
-#    splatfacto's training speed beside ulfloc's
+#    defaults), the same without the reference-view refinement, the fast path (only that stage after the
+#    coarse pose) and the paper's pipeline first, with, on fox, queries/s of the pipelined loop (0/1/3
+#    render-and-match rounds x 1/4/16 workers) and stock splatfacto's training speed beside ulfloc's
 #    (3,000 iterations each); 3. the other variants on both maps; 4. landmark building on
 #    1M ground-truth Gaussians x 100 views at 640x480 (scripts/benchmark_landmarks.py); 5. two Strecha
 #    scenes (x2, every-4th split) when they were carried. The pycolmap peers run on the CPU machine
@@ -23,13 +23,13 @@ FOX=(--out .bench/fox --steps "${FOX_STEPS:-15000}" --scene-units posed-colmap-d
      --cache-dir .bench/cache-fox)
 KITCHEN=(--out .bench/redkitchen --steps "${KITCHEN_STEPS:-15000}" sevenscenes-data --data .data/redkitchen
          --seed-stride 1 --cache-dir .bench/cache-redkitchen)
-python3 scripts/benchmark.py --variants ulfloc no-references paper "${STAGES[@]}" "${FOX[@]}"
+python3 scripts/benchmark.py --variants ulfloc no-references coarse-references paper "${STAGES[@]}" "${FOX[@]}"
 stamp fox
 python3 scripts/benchmark.py --stages throughput "${FOX[@]}"
 stamp fox_throughput
 python3 scripts/benchmark.py --stages train-speed "${FOX[@]}"
 stamp train_speed
-python3 scripts/benchmark.py --variants ulfloc no-references paper "${STAGES[@]}" "${KITCHEN[@]}"
+python3 scripts/benchmark.py --variants ulfloc no-references coarse-references paper "${STAGES[@]}" "${KITCHEN[@]}"
 stamp redkitchen
 python3 scripts/benchmark.py --stages landmarks localize consistency "${FOX[@]}"
 stamp fox_ablations

@@ -37,12 +37,12 @@ def test_localize_one_image_from_a_run(localized, synthetic_root):
 
 
 def test_a_run_without_its_training_images_localizes_without_the_last_stage(localized, synthetic_root, tmp_path):
-    """The run folder moved to a machine without the dataset: the epipolar refinement (it reads the
+    """The run folder moved to a machine without the dataset: the reference-view refinement (it reads the
     training images) is left out with a warning, and queries still get render-and-match's poses."""
     from ulfloc_ns.loading import load_map
 
     config, lm, _, _, command = localized
-    with pytest.warns(UserWarning, match="no epipolar refinement.*the data folder does not exist"):
+    with pytest.warns(UserWarning, match="no reference-view refinement.*the data folder does not exist"):
         loc = ulfloc_ns.Localizer.from_map(load_map(config, "cpu", data=tmp_path / "gone"), lm, command.settings)
     line = " ".join((synthetic_root / "sparse" / "0" / "cameras.txt").read_text().split()[1:])
     result = loc.localize(synthetic_root / "images" / "frame_0005.png", line)

@@ -130,9 +130,9 @@ def test_torchrun_shards_merge_to_single_process_outputs(localized, tmp_path):
             assert s2[stage][key] == pytest.approx(s1[stage][key], rel=1e-4)  # from poses equal to 1e-5
 
 
-def test_coarse_then_epipolar_refinement_alone(localized):
-    """Render-and-match and direct alignment off (the fast setting for a CPU): the epipolar refinement
-    starts from the coarse pose, with the coarse PnP's inliers as its 2D-3D terms, and improves on it."""
+def test_coarse_then_reference_view_refinement_alone(localized):
+    """Render-and-match and direct alignment off (the fast setting for a CPU): the reference-view
+    refinement starts from the coarse pose and improves on it."""
     config_path, lm, _, _, _ = localized
     cfg = LocalizeConfig(min_inliers=10, mutual=True, refine=RefineConfig(iters=0))
     cfg.refine.align.rounds = 0
@@ -148,5 +148,5 @@ def test_coarse_then_epipolar_refinement_alone(localized):
     assert len(errors) >= 7
     t, rot = np.median(np.array(errors), axis=0)
     t0, rot0 = np.median(np.array(coarse), axis=0)
-    print(f"coarse {100 * t0:.2f} cm / {rot0:.3f} deg -> epipolar {100 * t:.2f} cm / {rot:.3f} deg")
+    print(f"coarse {100 * t0:.2f} cm / {rot0:.3f} deg -> reference views {100 * t:.2f} cm / {rot:.3f} deg")
     assert t < 0.6 * t0 and rot < 0.8 * rot0

@@ -1,11 +1,11 @@
-"""The epipolar refinement against training views: its solve on exact synthetic geometry, its convergence
+"""The last refinement stage: points triangulated in training views, PnP on them, its convergence
 rule, and the pixel convention of its SIFT keypoints."""
 
 import cv2
 import numpy as np
 
 from ulfloc_ns.common.geometry import pose_error
-from ulfloc_ns.localization.references import ReferenceConfig, ViewMatches, ratio_matches, sampson, sift, solve
+from ulfloc_ns.localization.references import ReferenceConfig, ViewMatches, ratio_matches, sift, solve, triangulate
 
 K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
 W, H = 320, 240
@@ -25,13 +25,12 @@ def project(w2c: np.ndarray, X: np.ndarray) -> np.ndarray:
     return uv[:, :2] / uv[:, 2:]
 
 
-def scene(rng: np.random.Generator, outliers: float = 0.1):
-    """A query and four training views on one line (a camera path, where epipolar geometry alone leaves
-    the position along the line open), exact matches with some outliers, and exact 2D-3D
-    correspondences of the query."""
+def scene(rng: np.random.Generator, outliers: float = 0.1, points: int = 400):
+    """A query and four training views on one line (a camera path, where epipolar constraints alone leave
+    the position along the line open), the true points and exact matches with some outliers."""
     gt = camera([0.35, 0.0, 0.0], 3.0)
     refs = np.stack([camera([x, 0.0, 0.0], 2.0 * x) for x in (-0.4, 0.1, 0.6, 1.0)])
-    X = rng.uniform([-2, -1.5, 3], [2, 1.5, 6], (400, 3))
+    X = rng.uniform([-2, -1.5, 3], [2, 1.5, 6], (points, 3))
     xq, xr, ref = [], [], []
     for j, T in enumerate(refs):
         a, b = project(gt, X), project(T, X)
@@ -42,8 +41,7 @@ def scene(rng: np.random.Generator, outliers: float = 0.1):
         ref.append(np.full(len(X), j))
     views = ViewMatches(np.concatenate(xq), np.concatenate(xr), np.concatenate(ref), refs, np.stack([K] * 4),
                         ["a", "b", "c", "d"])
-    Y = rng.uniform([-2, -1.5, 3], [2, 1.5, 6], (300, 3))
-    return gt, views, (project(gt, Y), Y, 8.0)
+    return gt, views, X
 
 
 def nudge(T: np.ndarray, deg: float, shift) -> np.ndarray:
@@ -52,53 +50,51 @@ def nudge(T: np.ndarray, deg: float, shift) -> np.ndarray:
     return D @ T
 
 
-def test_sampson_distance_is_zero_on_true_matches_and_grows_off_the_line():
-    gt, views, _ = scene(np.random.default_rng(0), outliers=0.0)
-    d = sampson(gt, views.poses, K, views.Ks, views.xq, views.xr, views.ref)
-    assert np.abs(d).max() < 1e-8
-    moved = sampson(nudge(gt, 0.5, [0, 0, 0]), views.poses, K, views.Ks, views.xq, views.xr, views.ref)
-    assert np.median(np.abs(moved)) > 0.5
+def test_triangulated_points_are_the_true_ones_and_outliers_drop_out():
+    gt, views, X = scene(np.random.default_rng(0))
+    xq, P = triangulate(views, max_error=1.0, min_angle=1.0)
+    truth = {tuple(np.round(x, 6)): p for x, p in zip(project(gt, X), X)}
+    assert len(P) > 0.5 * len(X)  # a point with one random match of four drops out whole
+    assert max(np.abs(truth[tuple(np.round(x, 6))] - p).max() for x, p in zip(xq, P)) < 1e-9
+    # Seen from a single view, or under less than the smallest angle, no point is made.
+    assert len(triangulate(views, 1.0, min_angle=30.0)[1]) == 0
 
 
 def test_solve_reaches_the_true_pose_with_collinear_views():
-    """Exact matches: the true pose to rounding; render-and-match's correspondences pin the position along
-    the views' line, which the epipolar residuals alone leave open."""
-    gt, views, matches = scene(np.random.default_rng(1), outliers=0.0)
-    start = nudge(gt, 0.5, [0.02, -0.01, 0.03])
-    pose, stats = solve(start, K, W, H, views, matches, ReferenceConfig())
-    assert stats["stopped"] == "converged", stats
-    assert max(pose_error(pose, gt)) < 1e-9, pose_error(pose, gt)
-    alone, _ = solve(start, K, W, H, views, matches, ReferenceConfig(map_weight=0.0))
-    c = lambda T: -T[:3, :3].T @ T[:3, 3]  # noqa: E731
-    assert pose_error(alone, gt)[1] < 1e-9 and abs((c(alone) - c(gt))[0]) > 0.01  # slid along the line
+    """Exact matches with views on one line (where epipolar constraints leave the position along it open):
+    the triangulated points fix it, and PnP lands on the true pose."""
+    gt, views, _ = scene(np.random.default_rng(1), outliers=0.0)
+    pose, stats = solve(nudge(gt, 0.5, [0.02, -0.01, 0.03]), K, W, H, views, ReferenceConfig())
+    assert stats["stopped"] == "converged" and stats["points"] == 400, stats
+    assert max(pose_error(pose, gt)) < 1e-6, pose_error(pose, gt)
 
 
-def test_solve_with_outliers():
-    """10 % of the matches random: within 0.2 px of the truth (the few outliers that fall near their
-    epipolar lines pull a little)."""
-    gt, views, matches = scene(np.random.default_rng(1))
-    pose, stats = solve(nudge(gt, 0.5, [0.02, -0.01, 0.03]), K, W, H, views, matches, ReferenceConfig())
+def test_solve_with_outliers_and_noise():
+    """10 % random matches and 0.3-px noise on the query's keypoints: within 5 mm (at 3-6 m) and 0.05 deg."""
+    rng = np.random.default_rng(1)
+    gt, views, _ = scene(rng)
+    views.xq += np.tile(rng.normal(scale=0.3, size=(400, 2)), (4, 1))  # a keypoint's matches share its noise
+    pose, stats = solve(nudge(gt, 0.5, [0.02, -0.01, 0.03]), K, W, H, views, ReferenceConfig())
     t, r = pose_error(pose, gt)
-    assert t < 2e-3 and r < 0.03, (t, r, stats)  # 0.03 deg is 0.16 px at f = 300
+    assert stats["stopped"] == "converged" and t < 5e-3 and r < 0.05, (t, r, stats)
 
 
-def test_solve_is_undone_when_it_contradicts_render_and_match():
-    """Epipolar matches of one pose, render-and-match correspondences of another 5 px away: the
-    epipolar pose explains none of those, so the starting pose stays."""
-    gt, views, (p2d, p3d, _) = scene(np.random.default_rng(2), outliers=0.0)
-    other = nudge(gt, 1.0, [0, 0, 0])
-    start = nudge(other, 0.05, [0, 0, 0])
-    pose, stats = solve(start, K, W, H, views, (project(other, p3d), p3d, 1.0), ReferenceConfig(map_weight=0.0))
-    assert stats["stopped"].startswith("undone"), stats
-    assert np.array_equal(pose, start)
+def test_a_start_that_fits_the_held_out_points_better_stays():
+    """Started at the truth with noisy query keypoints, PnP cannot fit the held-out points better than
+    the truth does: the pose stays."""
+    rng = np.random.default_rng(5)
+    gt, views, _ = scene(rng, outliers=0.0, points=60)
+    views.xq += np.tile(rng.normal(scale=0.5, size=(60, 2)), (4, 1))
+    pose, stats = solve(gt, K, W, H, views, ReferenceConfig(reproj=2.0))
+    assert stats["stopped"].startswith("undone") and np.array_equal(pose, gt), stats
 
 
-def test_too_few_matches_leave_the_pose():
-    gt, views, matches = scene(np.random.default_rng(3))
+def test_too_few_points_leave_the_pose():
+    gt, views, _ = scene(np.random.default_rng(3))
     one = ViewMatches(views.xq[views.ref == 0], views.xr[views.ref == 0], views.ref[views.ref == 0], views.poses,
                       views.Ks, views.names)
-    pose, stats = solve(gt, K, W, H, one, matches, ReferenceConfig())
-    assert np.array_equal(pose, gt) and "matches in 1 views" in stats["stopped"]
+    pose, stats = solve(nudge(gt, 0.5, [0, 0, 0]), K, W, H, one, ReferenceConfig())
+    assert np.array_equal(pose, nudge(gt, 0.5, [0, 0, 0])) and stats["stopped"].startswith("0 triangulated points")
 
 
 def test_sift_keypoints_follow_the_image_at_any_working_size():

@@ -55,15 +55,12 @@ class LocalizeConfig:
 
 @dataclass
 class Coarse:
-    """The coarse stage's outcome: the pose (None on failure), its stats, inlier keypoints [N,2] and, on
-    success, their landmarks [N,3] and the RANSAC threshold in pixels."""
+    """The coarse stage's outcome: the pose (None on failure), its stats and inlier keypoints [N,2]."""
 
     pose: Optional[np.ndarray]
     stats: dict
     keypoints: np.ndarray
     failure: Optional[Tuple[str, str]] = None  # (kind, why)
-    points: Optional[np.ndarray] = None
-    threshold: float = 0.0
 
 
 class Localizer:
@@ -115,7 +112,7 @@ class Localizer:
         if stats["spread"] < self.cfg.min_spread:
             return Coarse(None, stats, inl, ("support", f"coarse PnP: the inliers cover {100 * stats['spread']:.1f} % "
                                                         f"of the image < {100 * self.cfg.min_spread:g} %"))
-        return Coarse(res.w2c, stats, inl, points=self.lm_xyz[ids[res.inliers]], threshold=thr)
+        return Coarse(res.w2c, stats, inl)
 
     @classmethod
     def from_run(cls, config: Union[str, Path], landmarks: Optional[Union[str, Path]] = None,
@@ -140,7 +137,7 @@ class Localizer:
     def from_map(cls, tm, landmarks: Union[str, Path], settings: Optional[LocalizeConfig] = None,
                  superpoint_weights: Optional[Path] = None, pictures: Optional[Path] = None) -> "Localizer":
         """The localizer of a loaded `TrainedMap` (ulfloc_ns.loading) and its landmark file, on the map's device.
-        The epipolar refinement reads the map's training images; without its dataset it is left out,
+        The reference-view refinement reads the map's training images; without its dataset it is left out,
         with a warning."""
         from ..features import load_extractor
         from ..loading import load_landmarks
@@ -198,7 +195,7 @@ class Localizer:
             return
         out.coarse_w2c = pose = coarse.pose
         if self.refiner is not None:
-            pose, stages, failure = self.refiner.refine(pose, image, K, watch, (coarse.keypoints, coarse.points, coarse.threshold))
+            pose, stages, failure = self.refiner.refine(pose, image, K, watch)
             out.stages.update(stages)
             if failure is not None:
                 out.failure_kind, out.failure = "refinement", failure

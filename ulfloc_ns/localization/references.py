@@ -1,17 +1,18 @@
-"""Epipolar refinement against the real training images: the last refinement stage.
+"""Absolute pose from points triangulated in the real training images: the last refinement stage.
 
 Render-and-match and direct alignment compare the query with renders, so they stop at the map's
 precision (a blurry map even pulls poses into its flaws). The training images are sharp and their
-poses are the map's ground truth: SIFT keypoints of the query are matched with those of the training
-views nearest its pose, and the pose is solved for that puts every match on its epipolar line
-(Sampson distance, Cauchy loss, Levenberg-Marquardt from the refined pose). No depth enters, so the
-map's geometry errors do not either. Epipolar lines leave one thing open: where the camera sits along
-the line of references that lie on one line with it (a camera path). Render-and-match's 2D-3D
-correspondences (the coarse PnP's inliers when render-and-match is off) fill it, with a small weight.
+poses are the map's ground truth. SIFT keypoints of the query are matched with those of the training
+views nearest its pose; a query keypoint matched in two or more views is triangulated from those views'
+known poses (kept when it reprojects within `triangulation_error` in each of them, seen under at least
+`min_angle`), and PnP (poselib's LO-RANSAC) on these points gives the pose. No rendered depth enters,
+so the map's geometry errors do not either; the earlier stages' pose only picks the views. Epipolar
+constraints of the same matches (session 8's solve) were biased on near-planar facades and along
+camera paths (docs/benchmarks.md, session 9).
 
-Convergence rule: every `holdout`-th match stays out of the solve; the new pose is kept only when those
-matches' robust cost is lower there than at the starting pose and it explains those 2D-3D
-correspondences about as well as the starting pose does.
+Convergence rule: every `holdout`-th point stays out of a first PnP; its pose is taken only when it has
+`min_inliers` inliers and the held-out points' robust reprojection cost is lower there than at the
+starting pose. PnP on all points then gives the reported pose, if it passes the same held-out test.
 """
 
 from __future__ import annotations
@@ -25,39 +26,33 @@ from typing import List, Optional, Sequence, Tuple, Union
 import cv2
 import numpy as np
 import torch
-from scipy.optimize import least_squares
-from scipy.spatial.transform import Rotation
 
 from ..common.errors import UserError
 from ..common.queries import Query
-from .pnp import count_inliers, reprojection_errors, reprojection_residuals
+from .pnp import msac_cost, solve_pnp
 
 
 @dataclass
 class ReferenceConfig:
     views: int = 5
-    """Training views matched with each query (0 turns the stage off). On fox x8's CPU map, 5 views take
-    the final error from 0.0098 units / 0.117 deg to 0.0047 / 0.048, and 3 or 8 views do worse
-    (docs/benchmarks.md, session 8)."""
+    """Training views matched with each query (0 turns the stage off)."""
     long_edge: int = 640
     """Query and training images are resized to this long edge for SIFT (small images are enlarged)."""
     features: int = 4096
     """SIFT keypoints per image at most."""
     ratio: float = 0.8
     """Lowe's ratio test on RootSIFT distances (0.9 keeps more outliers and did worse on fox x8)."""
-    loss_scale: float = 1.0
-    """Cauchy loss scale in pixels of a 640-px long edge."""
-    map_weight: float = 0.1
-    """Weight of render-and-match's reprojection residuals against the epipolar ones."""
+    triangulation_error: float = 2.0
+    """Largest reprojection error of a triangulated point in each of its views, in pixels of a 640-px
+    long edge."""
+    min_angle: float = 1.0
+    """Smallest angle in degrees between the rays of a triangulated point's views."""
+    reproj: float = 1.0
+    """PnP's RANSAC threshold in pixels of a 640-px long edge, and never below one query pixel."""
+    min_inliers: int = 20
+    """Fewest PnP inliers for a pose."""
     holdout: int = 5
-    """Every `holdout`-th match only judges the solve (the convergence rule)."""
-    min_matches: int = 50
-    """Fewest matches, over at least two views, for a solve."""
-    max_evaluations: int = 200
-    """Residual evaluations of the solve at most."""
-    min_match_support: float = 0.8
-    """The new pose is undone when it is an inlier of fewer than this fraction of the 2D-3D
-    correspondences that the starting pose explains."""
+    """Every `holdout`-th triangulated point only judges the first PnP (the convergence rule)."""
     cache_views: int = 64
     """Training views whose features are kept in memory (least recently used go first)."""
 
@@ -88,34 +83,6 @@ def ratio_matches(a: torch.Tensor, b: torch.Tensor, ratio: float) -> Tuple[np.nd
     ib = top.indices[ia, 0]
     mutual = sim.argmax(0)[ib] == ia
     return ia[mutual].cpu().numpy(), ib[mutual].cpu().numpy()
-
-
-def sampson(w2c: np.ndarray, refs: np.ndarray, Kq: np.ndarray, Kr: np.ndarray, xq: np.ndarray, xr: np.ndarray,
-            ref: np.ndarray) -> np.ndarray:
-    """Signed Sampson distances [N] (pixels) of matches xq [N,2] (query) <-> xr [N,2] (reference `ref` [N]),
-    for a query pose w2c [4,4] and reference poses refs [R,4,4] with intrinsics Kq [3,3], Kr [R,3,3]."""
-    rel = w2c @ np.linalg.inv(refs)  # reference camera -> query camera
-    R, t = rel[:, :3, :3], rel[:, :3, 3]
-    tx = np.zeros_like(R)
-    tx[:, 0, 1], tx[:, 0, 2], tx[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
-    tx -= tx.transpose(0, 2, 1)
-    F = np.linalg.inv(Kq).T @ (tx @ R) @ np.linalg.inv(Kr)
-    F = F[ref]
-    a = np.concatenate([xr, np.ones_like(xr[:, :1])], 1)
-    b = np.concatenate([xq, np.ones_like(xq[:, :1])], 1)
-    Fa, Ftb = np.einsum("nij,nj->ni", F, a), np.einsum("nji,nj->ni", F, b)
-    return np.sum(b * Fa, 1) / np.sqrt(Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Ftb[:, 0] ** 2 + Ftb[:, 1] ** 2 + 1e-30)
-
-
-def perturb(x: np.ndarray, w2c: np.ndarray) -> np.ndarray:
-    """The pose exp(x) w2c: x[:3] a rotation vector and x[3:] a translation, in the camera frame."""
-    D = np.eye(4)
-    D[:3, :3], D[:3, 3] = Rotation.from_rotvec(x[:3]).as_matrix(), x[3:]
-    return D @ w2c
-
-
-def cauchy_cost(r: np.ndarray, scale: float) -> float:
-    return float(np.sum(np.log1p((r / scale) ** 2)))
 
 
 @dataclass
@@ -156,7 +123,7 @@ class References:
         try:
             return cls(split_queries(tm.train_outputs), cfg, device)
         except UserError as e:
-            warnings.warn(f"no epipolar refinement (it needs the map's training images): {e}", stacklevel=2)
+            warnings.warn(f"no reference-view refinement (it needs the map's training images): {e}", stacklevel=2)
             return None
 
     def nearest(self, w2c: np.ndarray, n: int) -> List[int]:
@@ -206,57 +173,82 @@ class References:
             return ViewMatches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, int), np.zeros((0, 4, 4)), np.zeros((0, 3, 3)), [])
         return ViewMatches(np.concatenate(xq), np.concatenate(xr), np.concatenate(ref), np.stack(poses), np.stack(Ks), names)
 
-    def refine(self, pose: np.ndarray, image: np.ndarray, K: np.ndarray,
-               matches: Tuple[np.ndarray, np.ndarray, float]) -> Tuple[np.ndarray, dict]:
+    def refine(self, pose: np.ndarray, image: np.ndarray, K: np.ndarray) -> Tuple[np.ndarray, dict]:
         """`match`, then `solve`, for an [H,W,3] uint8 image with pinhole K."""
-        return solve(pose, K, image.shape[1], image.shape[0], self.match(pose, image), matches, self.cfg)
+        return solve(pose, K, image.shape[1], image.shape[0], self.match(pose, image), self.cfg)
 
 
-def solve(pose: np.ndarray, K: np.ndarray, W: int, H: int, views: ViewMatches,
-          matches: Tuple[np.ndarray, np.ndarray, float], cfg: ReferenceConfig) -> Tuple[np.ndarray, dict]:
-    """The epipolar solve from `pose` (dataset w2c) for a W x H query with pinhole K.
+def triangulate(views: ViewMatches, max_error: float, min_angle: float) -> Tuple[np.ndarray, np.ndarray]:
+    """The query keypoints matched in two or more views, triangulated (DLT) from the views' poses: query
+    pixels [T,2] and points [T,3] (dataset frame), only those within `max_error` pixels of each of their
+    views' keypoints, in front of them, and with rays at least `min_angle` degrees apart."""
+    # A keypoint's matches carry the very same coordinates. SIFT puts keypoints of several orientations
+    # at one place, so one place can be matched twice in a view: its first match there is kept.
+    first = np.unique(np.concatenate([views.xq, views.ref[:, None]], 1), axis=0, return_index=True)[1]
+    if len(first) == 0:
+        return np.zeros((0, 2)), np.zeros((0, 3))
+    xr, ref = views.xr[first], views.ref[first]
+    xq, track, counts = np.unique(views.xq[first], axis=0, return_inverse=True, return_counts=True)
+    track = track.ravel()
+    order = np.argsort(track, kind="stable")
+    slot = np.empty(len(track), int)
+    slot[order] = np.arange(len(track)) - np.repeat(np.cumsum(counts) - counts, counts)
+    # DLT in normalised coordinates: rows x * P[2] - P[0] and y * P[2] - P[1] per observation, zero padded.
+    P = views.poses[ref, :3, :]  # [N,3,4]
+    xn = np.einsum("nij,nj->ni", np.linalg.inv(views.Ks)[ref], np.concatenate([xr, np.ones((len(track), 1))], 1))
+    A = np.zeros((len(xq), len(views.names), 2, 4))
+    A[track, slot, 0] = xn[:, :1] * P[:, 2] - P[:, 0]
+    A[track, slot, 1] = xn[:, 1:2] * P[:, 2] - P[:, 1]
+    Xh = np.linalg.svd(A.reshape(len(xq), -1, 4))[2][:, -1]
+    X = Xh[:, :3] / np.where(np.abs(Xh[:, 3:]) > 1e-12, Xh[:, 3:], np.nan)
+    cam = np.einsum("nij,nj->ni", P[:, :, :3], X[track]) + P[:, :, 3]
+    uv = np.einsum("nij,nj->ni", views.Ks[ref], cam)
+    err = np.linalg.norm(uv[:, :2] / uv[:, 2:] - xr, axis=1)
+    good = np.ones(len(xq), bool)
+    np.logical_and.at(good, track, (cam[:, 2] > 0) & (err < max_error))
+    ray = cam / np.linalg.norm(cam, axis=1, keepdims=True)
+    ray = np.einsum("nji,nj->ni", P[:, :, :3], ray)  # world-frame ray directions
+    rays = np.zeros((len(xq), len(views.names), 3))
+    rays[track, slot] = ray
+    cos = np.einsum("tai,tbi->tab", rays, rays)
+    cos[np.einsum("tai,tbi->tab", np.abs(rays), np.abs(rays)) == 0] = 1.0  # padding
+    good &= (counts >= 2) & np.isfinite(X).all(1) & (cos.min((1, 2)) < np.cos(np.radians(min_angle)))
+    return xq[good], X[good]
 
-    Args:
-        views: the query's matches with training views.
-        matches: render-and-match's correspondences, or the coarse PnP's inliers when render-and-match
-            is off (query pixels [M,2], points [M,3], RANSAC threshold in pixels), which weigh in with
-            `map_weight` and judge the result.
+
+def solve(pose: np.ndarray, K: np.ndarray, W: int, H: int, views: ViewMatches, cfg: ReferenceConfig) -> Tuple[np.ndarray, dict]:
+    """The pose of a W x H query with pinhole K from its matches with training views, starting from
+    `pose` (dataset w2c), which it replaces only under the convergence rule (see the module docstring).
+
     Returns:
-        the pose (the starting one when the solve is not kept) and the stage's stats.
+        the pose and the stage's stats.
     """
     counts = np.bincount(views.ref, minlength=len(views.names))
     stats: dict = {"views": views.names, "matches": counts.tolist()}
-    if np.sum(counts >= 5) < 2 or counts.sum() < cfg.min_matches:
-        stats["stopped"] = f"{counts.sum()} matches in {np.sum(counts >= 5)} views (< {cfg.min_matches} in 2)"
+    s = max(W, H) / 640
+    p2d, p3d = triangulate(views, cfg.triangulation_error * s, cfg.min_angle)
+    thr = cfg.reproj * max(s, 1.0)
+    stats["points"] = len(p2d)
+    if len(p2d) < cfg.min_inliers:
+        stats["stopped"] = f"{len(p2d)} triangulated points (< {cfg.min_inliers})"
         return pose, stats
-    held = np.arange(len(views.xq)) % cfg.holdout == 0
-    fit = ~held
-    scale = cfg.loss_scale * max(W, H) / 640
-    p2d, p3d, thr = matches
-    keep = reprojection_errors(pose, p2d, p3d, K) < thr
-    # Both kinds of residual are in pixels; the map's are down-weighted, and normalised by their count
-    # against the matches', so that they decide only what epipolar geometry leaves open.
-    w = cfg.map_weight * np.sqrt(fit.sum() / max(keep.sum(), 1))
+    held = np.arange(len(p2d)) % cfg.holdout == 0
 
-    def epipolar(T: np.ndarray, sel: np.ndarray) -> np.ndarray:
-        return sampson(T, views.poses, K, views.Ks, views.xq[sel], views.xr[sel], views.ref[sel])
+    def judged(T: np.ndarray) -> float:
+        return msac_cost(T, p2d[held], p3d[held], K, thr)
 
-    def residuals(x: np.ndarray) -> np.ndarray:
-        T = perturb(x, pose)
-        return np.concatenate([epipolar(T, fit), w * reprojection_residuals(T, p2d[keep], p3d[keep], K)[0].ravel()])
-
-    sol = least_squares(residuals, np.zeros(6), loss="cauchy", f_scale=scale, x_scale="jac", method="trf",
-                        max_nfev=cfg.max_evaluations)
-    new = perturb(sol.x, pose)
-    cost = [cauchy_cost(epipolar(T, held), scale) for T in (new, pose)]
-    support = [count_inliers(T, p2d, p3d, K, thr) for T in (new, pose)]
-    stats.update(holdout_cost=cost, match_support=support, evaluations=int(sol.nfev),
-                 inliers=int(np.sum(np.abs(epipolar(new, np.ones_like(held))) < 2 * scale)))
-    if cost[0] >= cost[1]:
-        stats["stopped"] = "undone: the held-out matches fit the new pose no better"
+    first = solve_pnp(p2d[~held], p3d[~held], K, W, H, thr)
+    stats["inliers"] = 0 if first is None else first.num_inliers
+    if first is None or first.num_inliers < cfg.min_inliers:
+        stats["stopped"] = f"PnP on {int((~held).sum())} points: {stats['inliers']} inliers (< {cfg.min_inliers})"
         return pose, stats
-    if support[0] < cfg.min_match_support * support[1]:
-        stats["stopped"] = "undone: contradicts the 2D-3D correspondences"
+    stats["holdout_cost"] = [judged(first.w2c), judged(pose)]
+    if stats["holdout_cost"][0] >= stats["holdout_cost"][1]:
+        stats["stopped"] = "undone: the held-out points fit the new pose no better"
         return pose, stats
-    stats["stopped"] = "converged" if sol.status > 0 else "evaluation limit"
-    return new, stats
+    full = solve_pnp(p2d, p3d, K, W, H, thr)
+    if full is not None and judged(full.w2c) < stats["holdout_cost"][1]:
+        stats["inliers"], stats["stopped"] = full.num_inliers, "converged"
+        return full.w2c, stats
+    stats["stopped"] = "converged (held-out points left out)"
+    return first.w2c, stats

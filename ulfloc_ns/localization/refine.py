@@ -9,8 +9,8 @@ offsets, which leaves errors of a few tenths of a pixel.
 Direct alignment (`align.py`) then starts from whichever of the coarse and render-and-match poses a
 render fits best on held-out pixels, and aligns the render to the query photometrically.
 
-Last, the epipolar refinement (`references.py`) matches the query with the real training images nearest
-its pose and moves the pose onto the matches' epipolar lines: past the map's precision.
+Last, `references.py` matches the query with the real training images nearest its pose and solves
+PnP on the points those sharp images triangulate: past the map's precision.
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ class RefineConfig:
     align: AlignConfig = field(default_factory=AlignConfig)
     """Direct alignment (after the render-and-match rounds)."""
     references: ReferenceConfig = field(default_factory=ReferenceConfig)
-    """The final epipolar refinement against the training images."""
+    """The last stage: PnP on points triangulated in the training images nearest the pose."""
     background: float = 0.5
     """Grey level behind the render (uncovered pixels never match: their cells are masked)."""
 
@@ -60,10 +60,10 @@ class Refiner:
     def __init__(self, model, frame: SimilarityTransform, extractor: Extractor, cfg: RefineConfig,
                  references: Optional[References] = None):
         """`model` renders the map like `UlflocModel.render` (model-frame OpenCV viewmats); `frame` maps
-        dataset poses and points to the model's frame; `references`, the training views, enable the
-        epipolar refinement."""
+        dataset poses and points to the model's frame; `references`, the training views with the stage's
+        settings (`References.of_map(tm, cfg.references)`; None when it is off), enable the last stage."""
         self.model, self.frame, self.extractor, self.cfg = model, frame, extractor, cfg
-        self.references = references if cfg.references.views > 0 else None
+        self.references = references
 
     def working_size(self, W: int, H: int) -> Tuple[int, int]:
         """Render-and-match resolution: long edge `long_edge`, sides multiples of 32."""
@@ -145,11 +145,9 @@ class Refiner:
         view, stats = align(lambda v: self.render_view(v, Ka, Wa, Ha), query, Ka, views, self.cfg.align)
         return nearest_rotation(self.frame.viewmat_to_dataset(view.double().cpu()).numpy()), stats
 
-    def refine(self, pose: np.ndarray, image: torch.Tensor, K: np.ndarray, watch: Optional[Stopwatch] = None,
-               coarse_matches: Optional[Tuple[np.ndarray, np.ndarray, float]] = None) -> Tuple[np.ndarray, dict, Optional[str]]:
+    def refine(self, pose: np.ndarray, image: torch.Tensor, K: np.ndarray,
+               watch: Optional[Stopwatch] = None) -> Tuple[np.ndarray, dict, Optional[str]]:
         """The stages from a coarse pose (dataset w2c) for an image [3,H,W] in [0,1] with pinhole K.
-        `coarse_matches` (the coarse PnP's inlier pixels [N,2], landmarks [N,3] and threshold) stand in
-        for render-and-match's correspondences in the epipolar refinement when render-and-match is off.
 
         Returns:
             the refined pose; per stage its stats, how far it moved the pose (distance, degrees) and its
@@ -183,12 +181,11 @@ class Refiner:
                 if support[0] < self.cfg.align.min_match_support * support[1]:
                     pose, stats["stopped"] = before, stats["stopped"] + "; undone: contradicts the matches"
             out["align"] = {**stats, "moved": pose_error(pose, before), "seconds": time.perf_counter() - t0}
-        matches = matches if matches is not None else coarse_matches
-        if self.references is not None and matches is not None:
+        if self.references is not None:
             t0 = time.perf_counter()
             before = pose
             pixels = (image.permute(1, 2, 0) * 255).round().byte().cpu().numpy()
             with watch("references"):
-                pose, stats = self.references.refine(pose, pixels, K, matches)
+                pose, stats = self.references.refine(pose, pixels, K)
             out["references"] = {**stats, "moved": pose_error(pose, before), "seconds": time.perf_counter() - t0}
         return pose, out, None
