@@ -41,7 +41,7 @@ class ReferenceConfig:
     features: int = 4096
     """SIFT keypoints per image at most."""
     ratio: float = 0.8
-    """Lowe's ratio test on RootSIFT distances (0.9 keeps more outliers and did worse on fox x8)."""
+    """Lowe's ratio test on RootSIFT distances (0.9 did worse on fox x8 with session 8's epipolar solve)."""
     triangulation_error: float = 2.0
     """Largest reprojection error of a triangulated point in each of its views, in pixels of a 640-px
     long edge."""
