@@ -208,10 +208,9 @@ def triangulate(views: ViewMatches, max_error: float, min_angle: float) -> Tuple
     np.logical_and.at(good, track, (cam[:, 2] > 0) & (err < max_error))
     ray = cam / np.linalg.norm(cam, axis=1, keepdims=True)
     ray = np.einsum("nji,nj->ni", P[:, :, :3], ray)  # world-frame ray directions
-    rays = np.zeros((len(xq), len(views.names), 3))
-    rays[track, slot] = ray
-    cos = np.einsum("tai,tbi->tab", rays, rays)
-    cos[np.einsum("tai,tbi->tab", np.abs(rays), np.abs(rays)) == 0] = 1.0  # padding
+    rays, seen = np.zeros((len(xq), len(views.names), 3)), np.zeros((len(xq), len(views.names)), bool)
+    rays[track, slot], seen[track, slot] = ray, True
+    cos = np.where(seen[:, :, None] & seen[:, None, :], np.einsum("tai,tbi->tab", rays, rays), 1.0)
     good &= (counts >= 2) & np.isfinite(X).all(1) & (cos.min((1, 2)) < np.cos(np.radians(min_angle)))
     return xq[good], X[good]
 
