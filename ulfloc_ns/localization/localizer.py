@@ -95,9 +95,8 @@ class Localizer:
             qi, li = match_landmarks(kp.descriptors, self.lm_desc, self.cfg.match_threshold, self.cfg.mutual)
             p2d, ids = kp.keypoints[qi].double().cpu().numpy(), li.cpu().numpy()
         stats["matches"] = len(qi)
-        thr = self.cfg.coarse_reproj * max(W, H) / 640
         with watch("pnp"):
-            res = solve_pnp(p2d, self.lm_xyz[ids], K, W, H, thr)
+            res = solve_pnp(p2d, self.lm_xyz[ids], K, W, H, self.cfg.coarse_reproj * max(W, H) / 640)
         stats["inliers"] = 0 if res is None else res.num_inliers
         if res is None:
             return Coarse(None, stats, none, ("coarse", f"coarse PnP failed on {len(qi)} matches"))

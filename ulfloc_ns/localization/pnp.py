@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional, Tuple
+from typing import Optional
 
 import numpy as np
 import poselib
@@ -34,17 +34,12 @@ def solve_pnp(p2d: np.ndarray, p3d: np.ndarray, K: np.ndarray, width: int, heigh
     return PnPResult(T, inliers, int(inliers.sum()))
 
 
-def reprojection_residuals(w2c: np.ndarray, p2d: np.ndarray, p3d: np.ndarray, K: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """Reprojections of [N,3] points minus [N,2] pixels ([N,2]), and the points' depths in the camera [N]."""
-    cam = p3d @ w2c[:3, :3].T + w2c[:3, 3]
-    z = cam[:, 2]
-    return (cam @ K.T)[:, :2] / np.maximum(z, 1e-12)[:, None] - p2d, z
-
-
 def reprojection_errors(w2c: np.ndarray, p2d: np.ndarray, p3d: np.ndarray, K: np.ndarray) -> np.ndarray:
     """[N] pixel distances between [N,2] pixels and the reprojections of [N,3] points; inf behind the camera."""
-    r, z = reprojection_residuals(w2c, p2d, p3d, K)
-    return np.where(z > 0, np.linalg.norm(r, axis=1), np.inf)
+    cam = p3d @ w2c[:3, :3].T + w2c[:3, 3]
+    z = cam[:, 2]
+    uv = (cam @ K.T)[:, :2] / np.maximum(z, 1e-12)[:, None]
+    return np.where(z > 0, np.linalg.norm(uv - p2d, axis=1), np.inf)
 
 
 def count_inliers(w2c: np.ndarray, p2d: np.ndarray, p3d: np.ndarray, K: np.ndarray, max_reproj: float) -> int:
