@@ -52,12 +52,13 @@ def nudge(T: np.ndarray, deg: float, shift) -> np.ndarray:
 
 def test_triangulated_points_are_the_true_ones_and_outliers_drop_out():
     gt, views, X = scene(np.random.default_rng(0))
-    xq, P = triangulate(views, max_error=1.0, min_angle=1.0)
+    xq, P, err = triangulate(views, min_angle=1.0)
+    xq, P = xq[err < 1.0], P[err < 1.0]
     truth = {tuple(np.round(x, 6)): p for x, p in zip(project(gt, X), X)}
     assert len(P) > 0.5 * len(X)  # a point with one random match of four drops out whole
     assert max(np.abs(truth[tuple(np.round(x, 6))] - p).max() for x, p in zip(xq, P)) < 1e-9
     # Seen from a single view, or under less than the smallest angle, no point is made.
-    assert len(triangulate(views, 1.0, min_angle=30.0)[1]) == 0
+    assert (triangulate(views, min_angle=30.0)[2] < 1.0).sum() == 0
 
 
 def test_solve_reaches_the_true_pose_with_collinear_views():
@@ -77,6 +78,20 @@ def test_solve_with_outliers_and_noise():
     pose, stats = solve(nudge(gt, 0.5, [0.02, -0.01, 0.03]), K, W, H, views, ReferenceConfig())
     t, r = pose_error(pose, gt)
     assert stats["stopped"] == "converged" and t < 5e-3 and r < 0.05, (t, r, stats)
+
+
+def test_the_bound_on_triangulation_error_loosens_until_enough_points_pass():
+    """0.8-px noise on the training views' keypoints: the tightest bound (0.5 px at this size) keeps 17
+    points, too few for a pose; the defaults loosen it until 100 pass and land within 5 mm / 0.1 deg."""
+    rng = np.random.default_rng(2)
+    gt, views, _ = scene(rng, outliers=0.0)
+    views.xr += rng.normal(scale=0.8, size=views.xr.shape)
+    start = nudge(gt, 0.5, [0.02, -0.01, 0.03])
+    pose, stats = solve(start, K, W, H, views, ReferenceConfig(min_points=0))
+    assert stats["triangulation_error"] == 1.0 and np.array_equal(pose, start), stats
+    pose, stats = solve(start, K, W, H, views, ReferenceConfig())
+    t, r = pose_error(pose, gt)
+    assert stats["triangulation_error"] == 2.0 and stats["points"] >= 100 and t < 5e-3 and r < 0.1, (t, r, stats)
 
 
 def test_a_start_that_fits_the_held_out_points_better_stays():

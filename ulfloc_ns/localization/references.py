@@ -4,8 +4,10 @@ Render-and-match and direct alignment compare the query with renders, so they st
 precision (a blurry map even pulls poses into its flaws). The training images are sharp and their
 poses are the map's ground truth. SIFT keypoints of the query are matched with those of the training
 views nearest its pose; a query keypoint matched in two or more views is triangulated from those views'
-known poses (kept when it reprojects within `triangulation_error` in each of them, seen under at least
-`min_angle`), and PnP (poselib's LO-RANSAC) on these points gives the pose. No rendered depth enters,
+known poses (seen under at least `min_angle`), and PnP (poselib's LO-RANSAC) on these points gives the
+pose. A point is kept when it reprojects within a bound in each of its views: the tightest of
+`triangulation_error` that leaves `min_points` points, since a tight bound makes precise points but
+few (the scenes with fewest points lost most to a fixed 2-px bound: docs/benchmarks.md, session 10). No rendered depth enters,
 so the map's geometry errors do not either; the earlier stages' pose only picks the views. Epipolar
 constraints of the same matches (session 8's solve) were biased on near-planar facades and along
 camera paths (docs/benchmarks.md, session 9).
@@ -42,9 +44,11 @@ class ReferenceConfig:
     """SIFT keypoints per image at most."""
     ratio: float = 0.8
     """Lowe's ratio test on RootSIFT distances (0.9 did worse on fox x8 with session 8's epipolar solve)."""
-    triangulation_error: float = 2.0
-    """Largest reprojection error of a triangulated point in each of its views, in pixels of a 640-px
-    long edge."""
+    triangulation_error: Tuple[float, ...] = (1.0, 1.5, 2.0, 3.0, 4.0)
+    """Bounds on a triangulated point's reprojection error in each of its views, in pixels of a 640-px
+    long edge, tightest first: the first that leaves `min_points` points is used (else the last)."""
+    min_points: int = 100
+    """Triangulated points wanted under the tightest bound that has them."""
     min_angle: float = 1.0
     """Smallest angle in degrees between the rays of a triangulated point's views."""
     reproj: float = 1.0
@@ -178,15 +182,15 @@ class References:
         return solve(pose, K, image.shape[1], image.shape[0], self.match(pose, image), self.cfg)
 
 
-def triangulate(views: ViewMatches, max_error: float, min_angle: float) -> Tuple[np.ndarray, np.ndarray]:
+def triangulate(views: ViewMatches, min_angle: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The query keypoints matched in two or more views, triangulated (DLT) from the views' poses: query
-    pixels [T,2] and points [T,3] (dataset frame), only those within `max_error` pixels of each of their
-    views' keypoints, in front of them, and with rays at least `min_angle` degrees apart."""
+    pixels [T,2], points [T,3] (dataset frame) and each point's largest reprojection error in its views
+    [T] (pixels), only those in front of their views and with rays at least `min_angle` degrees apart."""
     # A keypoint's matches carry the very same coordinates. SIFT puts keypoints of several orientations
     # at one place, so one place can be matched twice in a view: its first match there is kept.
     first = np.unique(np.concatenate([views.xq, views.ref[:, None]], 1), axis=0, return_index=True)[1]
     if len(first) == 0:
-        return np.zeros((0, 2)), np.zeros((0, 3))
+        return np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0)
     xr, ref = views.xr[first], views.ref[first]
     xq, track, counts = np.unique(views.xq[first], axis=0, return_inverse=True, return_counts=True)
     track = track.ravel()
@@ -203,16 +207,15 @@ def triangulate(views: ViewMatches, max_error: float, min_angle: float) -> Tuple
     X = Xh[:, :3] / np.where(np.abs(Xh[:, 3:]) > 1e-12, Xh[:, 3:], np.nan)
     cam = np.einsum("nij,nj->ni", P[:, :, :3], X[track]) + P[:, :, 3]
     uv = np.einsum("nij,nj->ni", views.Ks[ref], cam)
-    err = np.linalg.norm(uv[:, :2] / uv[:, 2:] - xr, axis=1)
-    good = np.ones(len(xq), bool)
-    np.logical_and.at(good, track, (cam[:, 2] > 0) & (err < max_error))
+    err = np.zeros(len(xq))
+    np.maximum.at(err, track, np.where(cam[:, 2] > 0, np.linalg.norm(uv[:, :2] / uv[:, 2:] - xr, axis=1), np.inf))
     ray = cam / np.linalg.norm(cam, axis=1, keepdims=True)
     ray = np.einsum("nji,nj->ni", P[:, :, :3], ray)  # world-frame ray directions
     rays, seen = np.zeros((len(xq), len(views.names), 3)), np.zeros((len(xq), len(views.names)), bool)
     rays[track, slot], seen[track, slot] = ray, True
     cos = np.where(seen[:, :, None] & seen[:, None, :], np.einsum("tai,tbi->tab", rays, rays), 1.0)
-    good &= (counts >= 2) & np.isfinite(X).all(1) & (cos.min((1, 2)) < np.cos(np.radians(min_angle)))
-    return xq[good], X[good]
+    good = (counts >= 2) & np.isfinite(X).all(1) & np.isfinite(err) & (cos.min((1, 2)) < np.cos(np.radians(min_angle)))
+    return xq[good], X[good], err[good]
 
 
 def solve(pose: np.ndarray, K: np.ndarray, W: int, H: int, views: ViewMatches, cfg: ReferenceConfig) -> Tuple[np.ndarray, dict]:
@@ -225,9 +228,11 @@ def solve(pose: np.ndarray, K: np.ndarray, W: int, H: int, views: ViewMatches, c
     counts = np.bincount(views.ref, minlength=len(views.names))
     stats: dict = {"views": views.names, "matches": counts.tolist()}
     s = max(W, H) / 640
-    p2d, p3d = triangulate(views, cfg.triangulation_error * s, cfg.min_angle)
+    p2d, p3d, err = triangulate(views, cfg.min_angle)
+    bound = next((b for b in cfg.triangulation_error if (err < b * s).sum() >= cfg.min_points), cfg.triangulation_error[-1])
+    p2d, p3d = p2d[err < bound * s], p3d[err < bound * s]
     thr = cfg.reproj * max(s, 1.0)
-    stats["points"] = len(p2d)
+    stats["points"], stats["triangulation_error"] = len(p2d), bound
     if len(p2d) < cfg.min_inliers:
         stats["stopped"] = f"{len(p2d)} triangulated points (< {cfg.min_inliers})"
         return pose, stats
