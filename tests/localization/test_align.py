@@ -46,7 +46,8 @@ def test_refinement_reaches_the_exact_maps_precision(exact):
     rng = np.random.default_rng(0)
     errors, matched = [], []
     for image, gt in queries:
-        pose, stats, failure = refiner.refine(nudged(gt, rng, 2.0, 0.05), image, K.double().numpy())
+        pixels = (image.permute(1, 2, 0) * 255).round().byte().numpy()
+        pose, stats, failure = refiner.refine(nudged(gt, rng, 2.0, 0.05), image, pixels, K.double().numpy())
         assert failure is None
         errors.append(pose_error(pose, gt))
         matched.append(pose_error(np.array(stats["render_and_match"]["rounds"][-1].get("pose_w2c", gt)), gt))

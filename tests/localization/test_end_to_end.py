@@ -61,7 +61,8 @@ def test_refinement_recovers_perturbed_poses(localized):
         nudge[:3, :3] = cv2.Rodrigues(np.radians(2.0) * axis / np.linalg.norm(axis))[0]
         nudge[:3, 3] = 0.05 * shift / np.linalg.norm(shift)
         img, K = q.load()
-        pose, _, failure = loc.refiner.refine(nudge @ q.gt_w2c, torch.from_numpy(img).permute(2, 0, 1).float() / 255, K)
+        image = torch.from_numpy(img).permute(2, 0, 1).float() / 255
+        pose, _, failure = loc.refiner.refine(nudge @ q.gt_w2c, image, img, K)
         assert failure is None
         errors.append(pose_error(pose, q.gt_w2c))
     t, r = np.median(np.array(errors), axis=0)

@@ -194,7 +194,7 @@ class Localizer:
             return
         out.coarse_w2c = pose = coarse.pose
         if self.refiner is not None:
-            pose, stages, failure = self.refiner.refine(pose, image, K, watch)
+            pose, stages, failure = self.refiner.refine(pose, image, img, K, watch)
             out.stages.update(stages)
             if failure is not None:
                 out.failure_kind, out.failure = "refinement", failure

@@ -145,9 +145,10 @@ class Refiner:
         view, stats = align(lambda v: self.render_view(v, Ka, Wa, Ha), query, Ka, views, self.cfg.align)
         return nearest_rotation(self.frame.viewmat_to_dataset(view.double().cpu()).numpy()), stats
 
-    def refine(self, pose: np.ndarray, image: torch.Tensor, K: np.ndarray,
+    def refine(self, pose: np.ndarray, image: torch.Tensor, pixels: np.ndarray, K: np.ndarray,
                watch: Optional[Stopwatch] = None) -> Tuple[np.ndarray, dict, Optional[str]]:
-        """The stages from a coarse pose (dataset w2c) for an image [3,H,W] in [0,1] with pinhole K.
+        """The stages from a coarse pose (dataset w2c) for an image [3,H,W] in [0,1] with pinhole K;
+        `pixels` is the same image as [H,W,3] uint8, which the last stage's SIFT reads.
 
         Returns:
             the refined pose; per stage its stats, how far it moved the pose (distance, degrees) and its
@@ -184,7 +185,6 @@ class Refiner:
         if self.references is not None:
             t0 = time.perf_counter()
             before = pose
-            pixels = (image.permute(1, 2, 0) * 255).round().byte().cpu().numpy()
             with watch("references"):
                 pose, stats = self.references.refine(pose, pixels, K)
             out["references"] = {**stats, "moved": pose_error(pose, before), "seconds": time.perf_counter() - t0}
