@@ -402,6 +402,9 @@ def main(b: Benchmark) -> None:
     unknown = set(b.variants) - set(LOCALIZE_VARIANTS)
     if unknown:
         raise SystemExit(f"unknown variants {sorted(unknown)} (known: {', '.join(LOCALIZE_VARIANTS)})")
+    if "train-speed" in b.stages and not b.device.startswith("cuda"):
+        # Stock splatfacto puts its seed colours on CUDA unconditionally (SplatfactoModel.populate_modules).
+        raise SystemExit(f"the train-speed stage needs a CUDA device (--device {b.device}): stock splatfacto calls CUDA")
     b.out.mkdir(parents=True, exist_ok=True)
     b.dataparser.cache_dir = b.cache_dir or b.dataparser.cache_dir
     res = Results(b.out / "bench.json")
