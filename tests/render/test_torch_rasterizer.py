@@ -91,6 +91,25 @@ def test_gradients_match_finite_differences():
         assert torch.isclose(means.grad[i, j], fd, rtol=1e-3, atol=1e-6), (i, j, means.grad[i, j], fd)
 
 
+@pytest.mark.parametrize("depth", [1e-9, 0.0, -1e-9])
+def test_a_gaussian_in_the_camera_plane_leaves_gradients_finite(depth):
+    # Its projection overflows to inf/NaN; it must neither render nor send NaN back to the others
+    # (one such Gaussian made a CPU training run's parameters NaN).
+    scene = list(random_scene(n=50, seed=3))
+    means = scene[0].clone()
+    means[0] = torch.tensor([0.5, 0.2, depth])
+    scene[2] = torch.full_like(scene[2], 0.2)
+    params = [means] + scene[1:5]
+    for p in params:
+        p.requires_grad_(True)
+    out, _, meta = rasterization(*params, *scene[5:], 66, 46)
+    out.sum().backward()
+    assert all(torch.isfinite(p.grad).all() for p in params)
+    assert (meta["radii"][0, 0] == 0).all() and torch.isfinite(out).all()
+    others, _, _ = rasterization(*[p.detach()[1:] for p in params], *scene[5:], 66, 46)
+    assert (out - others).abs().max() < 1e-6
+
+
 def test_meta_has_installed_gsplat_layout_and_retains_grad():
     scene = random_scene()
     means = scene[0].clone().requires_grad_(True)

@@ -53,6 +53,42 @@ def _tile_intersections(
     return tile_ids[order], gauss_ids[order], tw, th
 
 
+def _project(
+    means: Tensor, covars: Tensor, viewmats: Tensor, Ks: Tensor, width: int, height: int, eps2d: float,
+    near_plane: float, far_plane: float, calc_compensations: bool,
+) -> Tuple[Tensor, Tensor, Tensor, Tensor, Optional[Tensor]]:
+    """gsplat's torch projection of only the Gaussians within each camera's depth range; the others get
+    zero radii, means2d, conics and compensations. Projecting a Gaussian at depth ~0 overflows its 2D
+    covariance to inf (det = inf - inf = NaN); masked out of the image, it still sends back
+    0 x NaN = NaN through autograd, which poisoned a CPU training run in a few (a Gaussian with
+    |depth| < 1e-9 among ~30k is enough).
+
+    Args:
+        means [N,3], covars [N,3,3], viewmats [C,4,4], Ks [C,3,3].
+    Returns:
+        gsplat's (radii [C,N,2] or [C,N], means2d [C,N,2], depths [C,N], conics [C,N,3],
+        compensations [C,N] or None).
+    """
+    C, N = viewmats.shape[0], means.shape[0]
+    depths = torch.einsum("cj,nj->cn", viewmats[:, 2, :3], means) + viewmats[:, 2, 3:]
+    inside = (depths.detach() > near_plane) & (depths.detach() < far_plane)
+    radii = means2d = conics = compensations = None
+    for c in range(C):
+        ids = torch.nonzero(inside[c]).squeeze(-1)
+        r, m2d, _, con, comp = _fully_fused_projection(
+            means[ids], covars[ids], viewmats[c : c + 1], Ks[c : c + 1], width, height, eps2d=eps2d,
+            near_plane=near_plane, far_plane=far_plane, calc_compensations=calc_compensations,
+        )
+        if radii is None:  # gsplat 1.4's radii are [C,N], 1.5's [C,N,2]
+            radii = r.new_zeros((C, N) + r.shape[2:])
+            means2d, conics = m2d.new_zeros(C, N, 2), con.new_zeros(C, N, 3)
+            compensations = None if comp is None else comp.new_zeros(C, N)
+        radii[c, ids], means2d[c, ids], conics[c, ids] = r[0], m2d[0], con[0]
+        if compensations is not None:
+            compensations[c, ids] = comp[0]
+    return radii, means2d, depths, conics, compensations
+
+
 def _composite_one_camera(
     means2d: Tensor,
     conics: Tensor,
@@ -166,9 +202,8 @@ def rasterization(
     """
     C = viewmats.shape[0]
     covars, _ = _quat_scale_to_covar_preci(quats, scales, compute_covar=True, compute_preci=False)
-    radii, means2d, depths, conics, compensations = _fully_fused_projection(
-        means, covars, viewmats, Ks, width, height, eps2d=eps2d, near_plane=near_plane,
-        far_plane=far_plane, calc_compensations=rasterize_mode == "antialiased",
+    radii, means2d, depths, conics, compensations = _project(
+        means, covars, viewmats, Ks, width, height, eps2d, near_plane, far_plane, rasterize_mode == "antialiased"
     )
     opac = opacities[None].expand(C, -1)
     if compensations is not None:
