@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import copy
+import random
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
 import torch
 from nerfstudio.engine.trainer import Trainer, TrainerConfig
 
@@ -55,7 +57,12 @@ def make_config(
 
 def setup_trainer(config: TrainerConfig) -> Trainer:
     """Writes config.yml and returns a ready Trainer (call `.train()`); the run lives in
-    `config.get_base_dir()`."""
+    `config.get_base_dir()`. Seeds Python, NumPy and torch with `config.machine.seed` first, as
+    `ns-train` does: the datamanager draws training views with `random`, so an unseeded run differs
+    from the last."""
+    random.seed(config.machine.seed)
+    np.random.seed(config.machine.seed)
+    torch.manual_seed(config.machine.seed)
     config.set_timestamp()
     config.save_config()
     trainer = config.setup(local_rank=0, world_size=1)
