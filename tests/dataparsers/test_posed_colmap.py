@@ -76,7 +76,13 @@ def test_scene_without_points_gets_triangulated_seeds(synthetic_root, synthetic_
     d = torch.cdist(torch.from_numpy(xyz).float(), synthetic_scene.gaussians.means).min(dim=1).values
     assert float(d.median()) < 0.1, float(d.median())
     assert len(parser.get_dataparser_outputs("train").metadata["points3D_xyz"]) == len(xyz)
-    assert list((tmp_path / "cache").glob("seeds-*.npz"))
+    assert len(list((tmp_path / "cache").glob("seeds-*.npz"))) == 1
+    # Another split must not reuse them: the new query frame_0001 (a training view before) is left out.
+    (root / "list_test.txt").write_text("frame_0001.png\n")
+    resplit = PosedColmapDataParserConfig(data=root, cache_dir=tmp_path / "cache").setup()
+    fresh = PosedColmapDataParserConfig(data=root, cache_dir=tmp_path / "fresh").setup()
+    assert np.array_equal(resplit.seed_points[0], fresh.seed_points[0]) and len(resplit.seed_points[0]) != len(xyz)
+    assert len(list((tmp_path / "cache").glob("seeds-*.npz"))) == 2
 
 
 def test_image_files_are_checked_before_training(synthetic_root, tmp_path):

@@ -146,8 +146,8 @@ class UlflocDataParser(DataParser):
         folder = self.cache_root / f"d{d}-{sig.hexdigest()[:8]}"
         out = [folder / (frame.name + ".png"), None if frame.mask is None else folder / (frame.name + ".mask.png")]
         for src, dst, nearest in ((frame.image, out[0], False), (frame.mask, out[1], True)):
-            if src is None or dst.exists():
-                continue
+            if src is None or (dst.exists() and dst.stat().st_mtime_ns >= src.stat().st_mtime_ns):
+                continue  # cached, and not older than its source
             check_image(src, frame.width, frame.height)
             img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
             if img is None:
@@ -164,7 +164,14 @@ class UlflocDataParser(DataParser):
             return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
         from .triangulate import triangulate_pairs
 
-        cache = self.cache_root / f"seeds-d{self.config.downscale_factor}-s{self.config.train_stride}.npz"
+        # Keyed by what the seeds are made of: another split, pose or image must not reuse them (seeds
+        # triangulated from what are now query images would leak those views into the map).
+        sig = hashlib.sha1()
+        for f in self.frames.train:
+            st = f.image.stat()
+            sig.update(f"{f.name} {st.st_size} {st.st_mtime_ns}".encode())
+            sig.update(np.ascontiguousarray(np.concatenate([f.w2c.ravel(), f.K.ravel()]), np.float64).tobytes())
+        cache = self.cache_root / f"seeds-d{self.config.downscale_factor}-{sig.hexdigest()[:12]}.npz"
         if cache.is_file():
             z = np.load(cache)
             return z["xyz"], z["rgb"]
