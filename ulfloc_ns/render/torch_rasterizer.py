@@ -60,8 +60,8 @@ def _project(
     """gsplat's torch projection of only the Gaussians within each camera's depth range; the others get
     zero radii, means2d, conics and compensations. Projecting a Gaussian at depth ~0 overflows its 2D
     covariance to inf (det = inf - inf = NaN); masked out of the image, it still sends back
-    0 x NaN = NaN through autograd, which poisoned a CPU training run in a few (a Gaussian with
-    |depth| < 1e-9 among ~30k is enough).
+    0 x NaN = NaN through autograd and turns its parameters NaN (one Gaussian with |depth| < 1e-9
+    among ~30k did so in about one CPU test run of four).
 
     Args:
         means [N,3], covars [N,3,3], viewmats [C,4,4], Ks [C,3,3].
