@@ -60,8 +60,8 @@ def setup_trainer(config: TrainerConfig) -> Trainer:
     `config.get_base_dir()`. Seeds Python, NumPy and torch with `config.machine.seed` first, as
     `ns-train` does: the datamanager draws training views with `random`, so an unseeded run differs
     from the last."""
-    # nerfstudio.scripts.train._set_random_seed does the same, but importing that module loads
-    # nerfstudio's method_configs, which discovers this plugin: a circular import.
+    # nerfstudio.scripts.train._set_random_seed does the same, but importing that module builds every
+    # nerfstudio method config (3.7 s here) for three lines.
     random.seed(config.machine.seed)
     np.random.seed(config.machine.seed)
     torch.manual_seed(config.machine.seed)
