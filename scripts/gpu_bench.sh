@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The GPU benchmark session of docs/benchmarks.md as one detached job, so that it outlives one device
 # call (each call then only waits and copies the results out: scripts/gpu_poll.sh does both).
+# 0. scripts/gpu_parity.py (our torch rasterizer against gsplat's kernels, seconds);
 # 1. `ns-localize demo` on the GPU (3,000 steps): the whole pipeline's CUDA paths in about a minute,
 #    before the long runs need them; 2. scripts/benchmark.py on fox (x2: .data/fox2) and on the real
 #    7-Scenes redkitchen subset (.data/redkitchen, from scripts/slim_7scenes.py), the method (ns-localize
@@ -15,6 +16,8 @@
 set -u
 stamp() { echo "$(date +%s) $*" >> .bench/steps.log; }
 stamp start "$(nvidia-smi --query-gpu=name --format=csv,noheader)"
+[ -f .bench/parity.json ] || python3 scripts/gpu_parity.py --out .bench/parity.json > .bench/parity.log 2>&1
+stamp parity
 [ -f .bench/demo/localization/summary.json ] || python3 -m ulfloc_ns.scripts.localize demo \
   --output-dir .bench/demo > .bench/demo.log 2>&1
 stamp demo

@@ -36,21 +36,26 @@ def compare(mode: str, device: str) -> dict:
     args = scene(device)
     bg = torch.rand(4, 3, device=device, generator=torch.Generator(device).manual_seed(1))
     kw = dict(sh_degree=3, render_mode="RGB+ED", rasterize_mode=mode, backgrounds=bg, packed=False)
-    a, alpha_a, _ = gsplat.rasterization(**args, **kw)
+    a, alpha_a, meta_a = gsplat.rasterization(**args, **kw)
     torch.cuda.synchronize()
     t = time.perf_counter()
-    b, alpha_b, _ = torch_rasterization(**args, **kw)
+    b, alpha_b, meta_b = torch_rasterization(**args, **kw)
     torch.cuda.synchronize()
     t_torch = time.perf_counter() - t
     rgb = (a[..., :3] - b[..., :3]).abs()
     valid = alpha_a[..., 0] > 0.5
     depth = (a[..., 3] - b[..., 3]).abs()[valid]
+    # Radii drive densification: ours follow the kernel's opacity-aware bound.
+    radii_a, radii_b = meta_a["radii"].long(), meta_b["radii"].long()
     return {
         "rasterize_mode": mode,
         "max_rgb_diff": float(rgb.max()),
         "mean_rgb_diff": float(rgb.mean()),
         "max_alpha_diff": float((alpha_a - alpha_b).abs().max()),
         "median_depth_diff": float(depth.median()),
+        "radii_equal_fraction": float((radii_a == radii_b).float().mean()),
+        "max_radii_diff": int((radii_a - radii_b).abs().max()),
+        "visible_gsplat_torch": [int((radii_a > 0).all(-1).sum()), int((radii_b > 0).all(-1).sum())],
         "torch_rasterizer_seconds_4_views": t_torch,
         "gaussians": int(args["means"].shape[0]),
         "resolution": [args["width"], args["height"]],

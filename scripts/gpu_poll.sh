@@ -14,7 +14,7 @@ pgrep -f gpu_bench.sh > /dev/null || [ -f .bench/DONE ] || setsid nohup bash scr
 while [ $SECONDS -lt $end ] && [ ! -f .bench/DONE ]; do sleep 5; done
 nvidia-smi --query-gpu=name,memory.used --format=csv,noheader
 # One archive: the device returns at most 8 files.
-cd .bench && find . \( -name bench.json -o -name bench.md -o -name '*.log' -o -name 'lm_bench.json' -o -name summary.json \
+cd .bench && find . \( -name bench.json -o -name bench.md -o -name '*.log' -o -name 'lm_bench.json' -o -name parity.json -o -name summary.json \
   -o -name results.json -o -name poses.txt -o -name DONE \) -not -path './cache*' -print0 \
   | tar -czf "$OUT/bench.tgz" --null -T -
 tail -n 5 steps.log job.log demo.log 2>/dev/null

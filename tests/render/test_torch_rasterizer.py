@@ -1,5 +1,7 @@
 """The torch rasterizer against a naive dense compositor, and its gsplat-shaped meta."""
 
+import math
+
 import gsplat
 import pytest
 import torch
@@ -108,6 +110,24 @@ def test_a_gaussian_in_the_camera_plane_leaves_gradients_finite(depth):
     assert (meta["radii"][0, 0] == 0).all() and torch.isfinite(out).all()
     others, _, _ = rasterization(*[p.detach()[1:] for p in params], *scene[5:], 66, 46)
     assert (out - others).abs().max() < 1e-6
+
+
+def test_radii_are_gsplat_cuda_opacity_aware_bounds():
+    # gsplat 1.5's kernel: opacity < 1/255 is culled, else ceil(min(3.33, sqrt(2 ln(255 o))) x sigma_px).
+    # Four round Gaussians 2 m ahead, sigma_px = sqrt((f s / z)^2 + eps2d).
+    opac = torch.tensor([0.003, 0.01, 0.1, 0.9])
+    means = torch.tensor([[-0.3, 0.0, 2.0], [-0.1, 0.0, 2.0], [0.1, 0.0, 2.0], [0.3, 0.0, 2.0]])
+    quats = torch.tensor([[1.0, 0, 0, 0]]).expand(4, 4)
+    scales = torch.full((4, 3), 0.02)
+    colors = torch.rand(4, 3, generator=torch.Generator().manual_seed(0))
+    Ks = torch.tensor([[[100.0, 0, 40.0], [0, 100.0, 30.0], [0, 0, 1]]])
+    _, _, meta = rasterization(means, quats, scales, opac, colors, torch.eye(4)[None], Ks, 80, 60)
+    sigma_px = math.sqrt((100.0 * 0.02 / 2.0) ** 2 + 0.3)
+    extend = torch.sqrt(2 * torch.log(opac * 255).clamp_min(0)).clamp_max(3.33)
+    expected = torch.where(opac < ALPHA_MIN, torch.zeros(4), torch.ceil(extend * sigma_px))
+    radii = meta["radii"][0]
+    radii = radii if radii.dim() == 2 else radii[:, None].expand(-1, 2)
+    assert radii.tolist() == expected[:, None].expand(-1, 2).tolist()
 
 
 def test_meta_has_installed_gsplat_layout_and_retains_grad():

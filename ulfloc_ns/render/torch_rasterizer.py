@@ -2,16 +2,17 @@
 
 Projection and spherical harmonics are gsplat's own pure-torch helpers, so `meta` (notably `radii`, [C,N]
 in gsplat 1.4 and [C,N,2] in 1.5) has the installed gsplat's layout and its DefaultStrategy densifies
-with it. Compositing is tiled like gsplat's CUDA kernel: each 16x16 tile composites only the Gaussians
-whose 3-sigma box touches it, front to back, with the kernel's constants (alpha <= 0.999, skip
-alpha < 1/255, stop before transmittance would fall to 1e-4). Everything is differentiable through
-autograd. Memory is bounded by processing tiles in chunks.
+with it; radii get gsplat 1.5's opacity-aware bound. Compositing is tiled like gsplat's CUDA kernel:
+each 16x16 tile composites only the Gaussians whose box touches it, front to back, with the kernel's
+constants (alpha <= 0.999, skip alpha < 1/255, stop before transmittance would fall to 1e-4).
+Everything is differentiable through autograd. Memory is bounded by processing tiles in chunks of
+similar Gaussian counts.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Dict, Literal, Optional, Tuple
+from typing import Dict, List, Literal, Optional, Tuple
 
 import torch
 from gsplat.cuda._torch_impl import _fully_fused_projection, _quat_scale_to_covar_preci, _spherical_harmonics
@@ -89,6 +90,60 @@ def _project(
     return radii, means2d, depths, conics, compensations
 
 
+def _opacity_aware_radii(radii: Tensor, means2d: Tensor, conics: Tensor, opacities: Tensor, width: int,
+                         height: int) -> Tensor:
+    """gsplat 1.5's CUDA bound (arXiv 2402.00525, B.2): a Gaussian whose opacity is below 1/255 is culled,
+    the others get a box of min(3.33, sqrt(2 ln(255 opacity))) sigmas, outside which alpha < 1/255. The
+    image is the same as with 3.33 sigmas (compositing skips alpha < 1/255), but fewer tiles are visited
+    and radii, which the densification strategy reads, are the CUDA kernel's.
+
+    Args:
+        radii [C,N,2] or [C,N] (projection's, 0 = culled), means2d [C,N,2], conics [C,N,3] (inverse of the
+        blurred 2D covariance), opacities [C,N] (with compensation).
+    Returns:
+        radii in the same layout and dtype.
+    """
+    a, b, c = conics.detach().unbind(-1)
+    det = (a * c - b * b).clamp_min(1e-20)
+    sigma = torch.stack([c / det, a / det], dim=-1).clamp_min(0).sqrt()  # the 2D covariance's diagonal
+    op = opacities.detach()
+    extend = torch.sqrt(2.0 * torch.log((op / ALPHA_MIN).clamp_min(1.0))).clamp_max(3.33)
+    r = torch.ceil(extend[..., None] * sigma)
+    m = means2d.detach()
+    keep = (
+        ((radii > 0) if radii.dim() == 3 else (radii > 0)[..., None]).all(-1)
+        & (op >= ALPHA_MIN) & (r > 0).all(-1)
+        & (m[..., 0] + r[..., 0] > 0) & (m[..., 0] - r[..., 0] < width)
+        & (m[..., 1] + r[..., 1] > 0) & (m[..., 1] - r[..., 1] < height)
+    )
+    r = torch.where(keep[..., None], r, torch.zeros_like(r))
+    return (r if radii.dim() == 3 else r.amax(-1)).to(radii.dtype)
+
+
+def _tile_chunks(per_tile: Tensor, pixels_per_tile: int, max_pairs: int, fill: float = 0.8) -> List[Tensor]:
+    """Groups the non-empty tiles, most Gaussians first, into chunks of similar counts: a chunk is padded
+    to its first tile's count, so each chunk's smallest tile keeps at least `fill` of it (padding to one
+    maximum wasted ~40 % of the work on a 384x256 view), and holds at most max_pairs (Gaussian, pixel) pairs.
+
+    Args:
+        per_tile: [n_tiles] Gaussians per tile.
+    Returns:
+        the chunks' tile indices.
+    """
+    counts, order = torch.sort(per_tile, descending=True)
+    counts = counts.tolist()
+    chunks, i = [], 0
+    while i < len(counts) and counts[i] > 0:
+        k_max = counts[i]
+        j = i + 1
+        limit = min(len(counts), i + max(1, max_pairs // (k_max * pixels_per_tile)))
+        while j < limit and counts[j] >= fill * k_max:
+            j += 1
+        chunks.append(order[i:j])
+        i = j
+    return chunks
+
+
 def _composite_one_camera(
     means2d: Tensor,
     conics: Tensor,
@@ -119,37 +174,32 @@ def _composite_one_camera(
     n_tiles, P = tw * th, tile_size * tile_size
     per_tile = torch.bincount(tile_ids, minlength=n_tiles)
     tile_start = torch.cumsum(per_tile, 0) - per_tile
-    # Pixel centres of every tile: [n_tiles, P, 2].
+    # Pixel centres along one tile's rows and columns, and each tile's corner.
     offs = torch.arange(tile_size, device=device, dtype=dtype) + 0.5
-    oy, ox = torch.meshgrid(offs, offs, indexing="ij")
     tx = (torch.arange(n_tiles, device=device) % tw).to(dtype) * tile_size
     ty = (torch.arange(n_tiles, device=device) // tw).to(dtype) * tile_size
-    pix = torch.stack([tx[:, None] + ox.reshape(1, -1), ty[:, None] + oy.reshape(1, -1)], dim=-1)
 
     out_img = features.new_zeros(n_tiles, P, D)
     out_alpha = features.new_zeros(n_tiles, P)
-    tile_order = torch.argsort(per_tile, descending=True)
-    i = 0
-    while i < n_tiles:
-        # Chunk tiles so that chunk_tiles x max_gaussians_per_tile x P stays under max_pairs.
-        k_max = int(per_tile[tile_order[i]])
-        if k_max == 0:
-            break
-        n_chunk = max(1, min(n_tiles - i, max_pairs // (k_max * P)))
-        tiles = tile_order[i : i + n_chunk]
-        i += n_chunk
-        k = torch.arange(k_max, device=device)
+    for tiles in _tile_chunks(per_tile, P, max_pairs):
+        k = torch.arange(int(per_tile[tiles[0]]), device=device)
         valid = k[None, :] < per_tile[tiles, None]  # [T,K]
         idx = (tile_start[tiles, None] + k[None, :]).clamp(max=max(len(gauss_ids) - 1, 0))
         g = gauss_ids[idx]  # [T,K]
-        d = pix[tiles][:, None, :, :] - means2d[g][:, :, None, :]  # [T,K,P,2]
-        c = conics[g][:, :, None, :]
-        sigma = 0.5 * (c[..., 0] * d[..., 0] ** 2 + c[..., 2] * d[..., 1] ** 2) + c[..., 1] * d[..., 0] * d[..., 1]
-        # Clamping before exp keeps masked-out entries finite: exp(-sigma) of a far-off pixel would be inf,
-        # and where() would then pass inf * 0 = NaN back to the parameters.
-        alpha = torch.clamp_max(opacities[g][:, :, None] * torch.exp(-sigma.clamp_min(0)), ALPHA_MAX)
-        keep = valid[:, :, None] & (sigma >= 0) & (alpha >= ALPHA_MIN)
-        alpha = torch.where(keep, alpha, torch.zeros_like(alpha))
+        # The quadratic form is separable over the tile's columns x and rows y:
+        # sigma[y,x] = a/2 dx^2 + c/2 dy^2 + b dx dy, so only its last two terms are [T,K,P]-sized.
+        dx = tx[tiles, None, None] + offs - means2d[g][..., :1]  # [T,K,S]
+        dy = ty[tiles, None, None] + offs - means2d[g][..., 1:]
+        a, b, c = conics[g].unbind(-1)  # [T,K]
+        sx, sy = 0.5 * a[..., None] * dx * dx, 0.5 * c[..., None] * dy * dy  # [T,K,S]
+        sigma = (sy[..., :, None] + sx[..., None, :] + (b[..., None] * dx)[..., None, :] * dy[..., :, None])
+        sigma = sigma.flatten(-2)  # [T,K,P], rows first like the pixel layout
+        # Padding entries get opacity 0, so alpha < 1/255 drops them. Clamping sigma before exp keeps
+        # masked-out entries finite: exp(-sigma) of a far-off pixel would be inf, and where() would then
+        # pass inf * 0 = NaN back to the parameters.
+        opac = torch.where(valid, opacities[g], torch.zeros_like(opacities[g]))
+        alpha = torch.clamp_max(opac[..., None] * torch.exp(-sigma.clamp_min(0)), ALPHA_MAX)
+        alpha = torch.where((sigma >= 0) & (alpha >= ALPHA_MIN), alpha, torch.zeros_like(alpha))
         trans_incl = torch.cumprod(1.0 - alpha, dim=1)  # [T,K,P]
         trans_excl = torch.cat([torch.ones_like(trans_incl[:, :1]), trans_incl[:, :-1]], dim=1)
         # The kernel stops before the Gaussian that would take transmittance to T_MIN or below.
@@ -208,6 +258,7 @@ def rasterization(
     opac = opacities[None].expand(C, -1)
     if compensations is not None:
         opac = opac * compensations
+    radii = _opacity_aware_radii(radii, means2d, conics, opac, width, height)
     visible = radii > 0 if radii.dim() == 2 else (radii > 0).all(dim=-1)  # [C,N]
 
     if sh_degree is None:
