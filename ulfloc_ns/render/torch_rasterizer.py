@@ -1,12 +1,12 @@
 """Pure-PyTorch stand-in for `gsplat.rasterization` (pinhole, unpacked), for CPU machines and tests.
 
-Projection and spherical harmonics are gsplat's own pure-torch helpers, so `meta` (notably `radii`, [C,N]
-in gsplat 1.4 and [C,N,2] in 1.5) has the installed gsplat's layout and its DefaultStrategy densifies
-with it; radii get gsplat 1.5's opacity-aware bound. Compositing is tiled like gsplat's CUDA kernel:
-each 16x16 tile composites only the Gaussians whose box touches it, front to back, with the kernel's
-constants (alpha <= 0.999, skip alpha < 1/255, stop before transmittance would fall to 1e-4).
-Everything is differentiable through autograd. Memory is bounded by processing tiles in chunks of
-similar Gaussian counts.
+Projection and spherical harmonics (of the visible Gaussians only, as in gsplat) are gsplat's own
+pure-torch helpers, so `meta` (notably `radii`, [C,N] in gsplat 1.4 and [C,N,2] in 1.5) has the installed
+gsplat's layout and its DefaultStrategy densifies with it; radii get gsplat 1.5's opacity-aware bound.
+Compositing is tiled like gsplat's CUDA kernel: each 16x16 tile composites only the Gaussians whose box
+touches it, front to back, with the kernel's constants (alpha <= 0.999, skip alpha < 1/255, stop before
+transmittance would fall to 1e-4). Everything is differentiable through autograd. Memory is bounded by
+processing tiles in chunks of similar Gaussian counts.
 """
 
 from __future__ import annotations
@@ -261,17 +261,15 @@ def rasterization(
     radii = _opacity_aware_radii(radii, means2d, conics, opac, width, height)
     visible = radii > 0 if radii.dim() == 2 else (radii > 0).all(dim=-1)  # [C,N]
 
-    if sh_degree is None:
-        feats = colors[None].expand(C, *colors.shape)
-    else:
-        campos = torch.inverse(viewmats)[:, :3, 3]
-        dirs = means[None] - campos[:, None]
-        feats = _spherical_harmonics(sh_degree, dirs, colors[None].expand(C, *colors.shape))
-        feats = torch.clamp_min(feats + 0.5, 0.0)
-    if render_mode in ("RGB+D", "RGB+ED"):
-        feats = torch.cat([feats, depths[..., None]], dim=-1)
-    elif render_mode in ("D", "ED"):
-        feats = depths[..., None]
+    campos = torch.inverse(viewmats)[:, :3, 3]
+
+    def features(c: int, ids: Tensor) -> Tensor:
+        """[len(ids), D] colours (SH evaluated, like gsplat, for the visible Gaussians only) and depths."""
+        if render_mode in ("D", "ED"):
+            return depths[c, ids, None]
+        f = colors[ids] if sh_degree is None else torch.clamp_min(
+            _spherical_harmonics(sh_degree, means[ids] - campos[c], colors[ids]) + 0.5, 0.0)
+        return torch.cat([f, depths[c, ids, None]], dim=-1) if render_mode in ("RGB+D", "RGB+ED") else f
 
     renders, alphas = [], []
     for c in range(C):
@@ -279,7 +277,7 @@ def rasterization(
         r_xy = radii[c, ids] if radii.dim() == 3 else radii[c, ids, None].expand(-1, 2)
         order = torch.argsort(depths[c, ids].detach())
         img, alpha = _composite_one_camera(
-            means2d[c, ids], conics[c, ids], opac[c, ids], feats[c, ids], order, r_xy.to(means2d.dtype),
+            means2d[c, ids], conics[c, ids], opac[c, ids], features(c, ids), order, r_xy.to(means2d.dtype),
             width, height, tile_size, max_pairs,
         )
         renders.append(img)
