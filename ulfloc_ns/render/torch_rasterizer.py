@@ -188,8 +188,9 @@ def _composite_one_camera(
         g = gauss_ids[idx]  # [T,K]
         # The quadratic form is separable over the tile's columns x and rows y:
         # sigma[y,x] = a/2 dx^2 + c/2 dy^2 + b dx dy, so only its last two terms are [T,K,P]-sized.
-        dx = tx[tiles, None, None] + offs - means2d[g][..., :1]  # [T,K,S]
-        dy = ty[tiles, None, None] + offs - means2d[g][..., 1:]
+        m = means2d[g]  # [T,K,2]
+        dx = tx[tiles, None, None] + offs - m[..., :1]  # [T,K,S]
+        dy = ty[tiles, None, None] + offs - m[..., 1:]
         a, b, c = conics[g].unbind(-1)  # [T,K]
         sx, sy = 0.5 * a[..., None] * dx * dx, 0.5 * c[..., None] * dy * dy  # [T,K,S]
         sigma = (sy[..., :, None] + sx[..., None, :] + (b[..., None] * dx)[..., None, :] * dy[..., :, None])
@@ -197,7 +198,8 @@ def _composite_one_camera(
         # Padding entries get opacity 0, so alpha < 1/255 drops them. Clamping sigma before exp keeps
         # masked-out entries finite: exp(-sigma) of a far-off pixel would be inf, and where() would then
         # pass inf * 0 = NaN back to the parameters.
-        opac = torch.where(valid, opacities[g], torch.zeros_like(opacities[g]))
+        opac = opacities[g]
+        opac = torch.where(valid, opac, torch.zeros_like(opac))
         alpha = torch.clamp_max(opac[..., None] * torch.exp(-sigma.clamp_min(0)), ALPHA_MAX)
         alpha = torch.where((sigma >= 0) & (alpha >= ALPHA_MIN), alpha, torch.zeros_like(alpha))
         trans_incl = torch.cumprod(1.0 - alpha, dim=1)  # [T,K,P]
