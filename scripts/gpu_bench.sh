@@ -2,36 +2,40 @@
 # The GPU benchmark session of docs/benchmarks.md as one detached job, so that it outlives one device
 # call (each call then only waits and copies the results out: scripts/gpu_poll.sh does both).
 # 0. scripts/gpu_parity.py (our torch rasterizer against gsplat's kernels, seconds);
-# 1. `ns-localize demo` on the GPU (3,000 steps): the whole pipeline's CUDA paths in about a minute,
-#    before the long runs need them; 2. scripts/benchmark.py on fox (x2: .data/fox2) and on the real
-#    7-Scenes redkitchen subset (.data/redkitchen, from scripts/slim_7scenes.py), the method (ns-localize
-#    defaults), the same without the reference-view refinement, the fast path (only that stage after the
-#    coarse pose) and the paper's pipeline first, with, on fox, queries/s of the pipelined loop (0/1/3
-#    render-and-match rounds x 1/4/16 workers) and stock splatfacto's training speed beside ulfloc's
-#    (3,000 iterations each); 3. the other variants on both maps; 4. landmark building on
-#    1M ground-truth Gaussians x 100 views at 640x480 (scripts/benchmark_landmarks.py); 5. two Strecha
-#    scenes (x2, every-4th split) when they were carried. The pycolmap peers run on the CPU machine
-#    (`--stages peer`, same data and splits). Every step resumes from what .bench already holds;
-#    .bench/DONE marks the end.
+# 1. #15's targets, first because a call may be the last the device budget allows: scripts/benchmark.py
+#    trains fox (x2: .data/fox2) and localizes with the method (ns-localize defaults), then measures the
+#    pipelined loop's queries/s on that map (0/1/3 render-and-match rounds x 1/4/16 workers, peak memory,
+#    GPU busy fraction) and stock splatfacto's training speed beside ulfloc's (3,000 iterations each);
+# 2. `ns-localize demo` on the GPU (3,000 steps); 3. on fox and on the real 7-Scenes redkitchen subset
+#    (.data/redkitchen, from scripts/slim_7scenes.py): the method, the same without the reference-view
+#    refinement, the fast path (only that stage after the coarse pose) and the paper's pipeline, then the
+#    other variants on both maps; 4. landmark building on 1M ground-truth Gaussians x 100 views at 640x480
+#    (scripts/benchmark_landmarks.py); 5. two Strecha scenes (x2, every-4th split) when they were carried.
+#    The pycolmap peers run on the CPU machine (`--stages peer`, same data and splits). Every step resumes
+#    from what .bench already holds; .bench/DONE marks the end.
 set -u
 stamp() { echo "$(date +%s) $*" >> .bench/steps.log; }
 stamp start "$(nvidia-smi --query-gpu=name --format=csv,noheader)"
 [ -f .bench/parity.json ] || python3 scripts/gpu_parity.py --out .bench/parity.json > .bench/parity.log 2>&1
 stamp parity
-[ -f .bench/demo/localization/summary.json ] || python3 -m ulfloc_ns.scripts.localize demo \
-  --output-dir .bench/demo > .bench/demo.log 2>&1
-stamp demo
 STAGES=(--stages train landmarks localize)
 FOX=(--out .bench/fox --steps "${FOX_STEPS:-15000}" --scene-units posed-colmap-data --data .data/fox2
      --cache-dir .bench/cache-fox)
 KITCHEN=(--out .bench/redkitchen --steps "${KITCHEN_STEPS:-15000}" sevenscenes-data --data .data/redkitchen
          --seed-stride 1 --cache-dir .bench/cache-redkitchen)
-python3 scripts/benchmark.py --variants ulfloc no-references coarse-references paper "${STAGES[@]}" "${FOX[@]}"
-stamp fox
+# #15's targets first (a call may be the last one the budget allows): the fox map with the method,
+# the pipelined loop's queries/s on it, and the training comparison; then the rest.
+python3 scripts/benchmark.py --variants ulfloc "${STAGES[@]}" "${FOX[@]}"
+stamp fox_ulfloc
 python3 scripts/benchmark.py --stages throughput "${FOX[@]}"
 stamp fox_throughput
 python3 scripts/benchmark.py --stages train-speed "${FOX[@]}"
 stamp train_speed
+[ -f .bench/demo/localization/summary.json ] || python3 -m ulfloc_ns.scripts.localize demo \
+  --output-dir .bench/demo > .bench/demo.log 2>&1
+stamp demo
+python3 scripts/benchmark.py --variants ulfloc no-references coarse-references paper "${STAGES[@]}" "${FOX[@]}"
+stamp fox
 python3 scripts/benchmark.py --variants ulfloc no-references coarse-references paper "${STAGES[@]}" "${KITCHEN[@]}"
 stamp redkitchen
 python3 scripts/benchmark.py --stages landmarks localize consistency "${FOX[@]}"
