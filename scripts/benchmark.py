@@ -255,16 +255,20 @@ def stage_throughput(b: Benchmark, res: Results, tm) -> None:
     queries = [replace(base[i % len(base)], index=i) for i in range(b.throughput_queries)]
     for rounds in b.throughput_rounds:
         # The serial loop (nothing read ahead) first: the reference for speed and poses.
-        runs = [(f"rounds{rounds}-serial", 1, 0)] + [(f"rounds{rounds}-workers{w}", w, 2) for w in b.throughput_workers]
-        if all(res.get("throughput", k) is not None for k, _, _ in runs):
+        # On a GPU, the pipelined runs again with a CUDA stream per worker (`localized(streams=True)`).
+        runs = [(f"rounds{rounds}-serial", 1, 0, False)] + [(f"rounds{rounds}-workers{w}", w, 2, False)
+                                                            for w in b.throughput_workers]
+        if b.device.startswith("cuda"):
+            runs += [(f"rounds{rounds}-workers{w}-streams", w, 2, True) for w in b.throughput_workers if w > 1]
+        if all(res.get("throughput", k) is not None for k, *_ in runs):
             continue
         cfg = LocalizeConfig()
         cfg.refine.iters = rounds
         loc = Localizer.from_map(tm, b.out / "landmarks" / "kc-gwff.pt", cfg)
         loc.localize(queries[0])  # warm-up
         serial = None
-        for key, workers, read_ahead in runs:
-            out = timed(b.device, lambda: {"results": list(localized(loc, queries, workers, read_ahead))})
+        for key, workers, read_ahead, streams in runs:
+            out = timed(b.device, lambda: {"results": list(localized(loc, queries, workers, read_ahead, streams))})
             poses = [r.pose_w2c for r in out.pop("results")]
             serial = serial if serial is not None else poses
             diff = [float(np.abs(p - q).max() / max(1.0, np.abs(q).max())) for p, q in zip(poses, serial)

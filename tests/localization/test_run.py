@@ -126,3 +126,60 @@ def test_pipelined_loop_keeps_order_results_and_bounded_memory(tmp_path):
         Query._read = original
     assert piped == serial and [r["name"] for r in piped] == [q.name for q in qs]
     assert 3 <= state["peak"] <= 5
+
+
+def test_streams_give_each_worker_a_cuda_stream_drained_per_query(monkeypatch):
+    """With `streams` on a CUDA localizer, every query runs under its worker thread's own stream, which is
+    synchronized before the result is handed on; the results are the serial loop's. CUDA's stream API is
+    replaced by a recorder, so this runs on the CPU."""
+    import contextlib
+    import threading
+
+    import torch
+
+    from ulfloc_ns.localization.run import localized
+
+    current = threading.local()
+    made = []
+
+    class Stream:
+        def __init__(self, device):
+            assert torch.device(device).type == "cuda"
+            self.threads, self.synced = set(), 0
+            made.append(self)
+
+        def synchronize(self):
+            self.synced += 1
+
+    @contextlib.contextmanager
+    def stream(s):
+        current.s = s
+        try:
+            yield
+        finally:
+            current.s = None
+
+    monkeypatch.setattr(torch.cuda, "Stream", Stream)
+    monkeypatch.setattr(torch.cuda, "stream", stream)
+    seen = []
+
+    class OnCuda(StubLocalizer):
+        device = torch.device("cuda:0")
+
+        def localize(self, q):
+            s = getattr(current, "s", None)
+            if s is not None:
+                s.threads.add(threading.get_ident())
+                seen.append((q.name, s))
+            return super().localize(q)
+
+    qs = queries(9)
+    serial = [r.to_json() for r in localized(OnCuda(), qs, workers=1, read_ahead=0, streams=True)]
+    assert not seen  # the serial loop stays on the default stream
+    piped = [r.to_json() for r in localized(OnCuda(), qs, workers=3, read_ahead=1, streams=True)]
+    assert piped == serial and sorted(n for n, _ in seen) == sorted(q.name for q in qs)
+    assert 1 <= len(made) <= 3 and all(len(s.threads) == 1 for s in made)
+    assert sum(s.synced for s in made) == len(qs)
+    seen.clear()
+    list(localized(OnCuda(), qs, workers=3, read_ahead=1))  # streams off: the default stream
+    assert not seen

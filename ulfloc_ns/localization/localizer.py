@@ -81,6 +81,11 @@ class Localizer:
         self.lm_desc = landmarks.descriptors.to(extractor.device).float()
         self.long_edge = landmarks.info.get("long_edge")  # queries are detected at the map's resolution
 
+    @property
+    def device(self) -> torch.device:
+        """Where the localizer's tensors live (the extractor's device)."""
+        return torch.device(self.extractor.device)
+
     def coarse(self, image: torch.Tensor, K: np.ndarray, watch: Optional[Stopwatch] = None) -> Coarse:
         """Keypoints matched to landmarks, PnP, and the support test, for an image [3,H,W] in [0,1]."""
         watch = watch or Stopwatch()

@@ -143,7 +143,7 @@ class References:
         with self._lock:
             if i in self._cache:
                 self._cache.move_to_end(i)
-                return self._cache[i]
+                return self._used_here(self._cache[i])
         try:
             image, K = self.views[i].load()
             xy, desc = sift(image, self.cfg.long_edge, self.cfg.features)
@@ -154,6 +154,15 @@ class References:
             self._cache[i] = feats
             while len(self._cache) > self.cfg.cache_views:
                 self._cache.popitem(last=False)
+        return feats
+
+    @staticmethod
+    def _used_here(feats: Optional[Tuple[np.ndarray, torch.Tensor, np.ndarray]]):
+        """A cached view's features, its descriptors marked as used by the calling thread's CUDA stream: a
+        descriptor tensor cached by one worker's stream and evicted while another's kernels still read it
+        is then not handed out again before those kernels finish."""
+        if feats is not None and feats[1].is_cuda:
+            feats[1].record_stream(torch.cuda.current_stream(feats[1].device))
         return feats
 
     def match(self, pose: np.ndarray, image: np.ndarray) -> ViewMatches:

@@ -18,11 +18,14 @@ import fcntl
 import hashlib
 import json
 import os
+import threading
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, Deque, Dict, Iterator, List, Optional, Sequence
+
+import torch
 
 from ..common.errors import UserError
 from ..common.poses import write_poses
@@ -108,12 +111,32 @@ def _append(log: Path) -> Iterator:
         f.close()
 
 
-def localized(localizer, queries: Sequence[Query], workers: int = 1, read_ahead: int = 2) -> Iterator[QueryResult]:
+def _on_own_stream(localize: Callable[[Query], QueryResult], device: torch.device) -> Callable[[Query], QueryResult]:
+    """`localize` run on a CUDA stream of the calling thread's own, so that one query's synchronizations
+    (every `.cpu()`) wait for its own kernels only, not for those the other workers queued, and small
+    kernels of several queries can run at once. The stream is drained before the result is returned:
+    no query's work is in flight when the next one starts on that thread."""
+    local = threading.local()
+
+    def run(q: Query) -> QueryResult:
+        if not hasattr(local, "stream"):
+            local.stream = torch.cuda.Stream(device)
+        with torch.cuda.stream(local.stream):
+            result = localize(q)
+            local.stream.synchronize()
+        return result
+
+    return run
+
+
+def localized(localizer, queries: Sequence[Query], workers: int = 1, read_ahead: int = 2,
+              streams: bool = False) -> Iterator[QueryResult]:
     """The results of `queries`, in their order. A background thread reads, decodes and undistorts the
     images of the next `workers + read_ahead` queries; `workers` threads localize that many queries at
-    once (torch and OpenCV release the GIL, so one query's reading and array work overlap another's
-    extraction and rendering). Each query's result is the serial loop's: the localizer keeps no state
-    between queries. At most `workers + read_ahead` images are in memory."""
+    once (torch, OpenCV and poselib release the GIL, so one query's reading, SIFT and RANSAC overlap
+    another's extraction and rendering). With `streams`, on a CUDA localizer (`localizer.device`), each
+    worker queues its kernels on its own stream. Each query's result is the serial loop's: the localizer
+    keeps no state between queries. At most `workers + read_ahead` images are in memory."""
     if workers <= 1 and read_ahead <= 0:
         yield from (localizer.localize(q) for q in queries)
         return
@@ -121,12 +144,14 @@ def localized(localizer, queries: Sequence[Query], workers: int = 1, read_ahead:
     pool = ThreadPoolExecutor(max(1, workers), thread_name_prefix="ulfloc-localize")
     jobs: Deque[Future] = deque()
     pending = iter(queries)
+    device = torch.device(getattr(localizer, "device", "cpu"))
+    localize = _on_own_stream(localizer.localize, device) if streams and device.type == "cuda" else localizer.localize
 
     def submit() -> None:
         q = next(pending, None)
         if q is not None:
             q.read_ahead(reader)
-            jobs.append(pool.submit(localizer.localize, q))
+            jobs.append(pool.submit(localize, q))
 
     try:
         for _ in range(max(1, workers) + read_ahead):
@@ -143,14 +168,14 @@ def localized(localizer, queries: Sequence[Query], workers: int = 1, read_ahead:
 def run_queries(localizer, queries: Sequence[Query], output_dir: Path, run: dict,
                 thresholds: str = "indoor", scene_units: bool = False,
                 progress: Optional[Callable[[], None]] = None, shard: Shard = Shard(),
-                workers: int = 1, read_ahead: int = 2) -> Optional[dict]:
+                workers: int = 1, read_ahead: int = 2, streams: bool = False) -> Optional[dict]:
     """Localizes this process's share of `queries` not already finished in `output_dir`, then writes the
     outputs (rank 0).
 
     Args:
         localizer: anything with `localize(Query) -> QueryResult`.
         run: the run's description (see `describe_run`), kept in run.json and checked when resuming.
-        workers, read_ahead: the pipeline of `localized` (the results do not depend on them).
+        workers, read_ahead, streams: the pipeline of `localized` (the results do not depend on them).
     Returns:
         the summary (also in summary.json); None on ranks other than 0.
     """
@@ -163,7 +188,7 @@ def run_queries(localizer, queries: Sequence[Query], output_dir: Path, run: dict
         for _ in range(sum(q.name in done for q in mine)):
             progress()
     with _append(log) as f:
-        for result in localized(localizer, [q for q in mine if q.name not in done], workers, read_ahead):
+        for result in localized(localizer, [q for q in mine if q.name not in done], workers, read_ahead, streams):
             done[result.name] = result
             f.write((dumps(result.to_json()) + "\n").encode())
             f.flush()

@@ -134,6 +134,8 @@ class Localize:
     the results do not depend on it."""
     read_ahead: int = 2
     """Queries whose images a background thread reads and undistorts ahead of the localizer."""
+    streams: bool = False
+    """On a GPU, each worker queues its kernels on a CUDA stream of its own (with --workers > 1)."""
     device: Optional[str] = None
     """Torch device (default: cuda when available, else cpu; under torchrun cuda:LOCAL_RANK)."""
     data: Optional[Path] = None
@@ -172,7 +174,7 @@ class Localize:
                                 total=sum(shard.takes(q.index) for q in queries))
             summary = run_queries(loc, queries, self.output_dir, run, self.thresholds, self.scene_units,
                                   progress=lambda: bar.advance(task), shard=shard, workers=self.workers,
-                                  read_ahead=self.read_ahead)
+                                  read_ahead=self.read_ahead, streams=self.streams)
         shard.close()
         if summary is None:
             return None
