@@ -75,22 +75,31 @@ def test_expected_depth_and_background():
     assert centre[0] > 0.9 and corner[2] > 0.99 and alpha[0, 0, 0, 0] < 1e-3
 
 
-def test_gradients_match_finite_differences():
+@pytest.mark.parametrize("param", [0, 1, 2, 3, 4])
+def test_gradients_match_finite_differences(param):
+    """The hand-written compositing backward, through every parameter (means, quats, scales, opacities,
+    colours) and every output (colour, expected depth, alpha), against central differences."""
     scene = list(random_scene(n=40, seed=2, dtype=torch.float64))
-    means = scene[0].clone().requires_grad_(True)
-    w = torch.rand(1, 46, 66, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    g = torch.Generator().manual_seed(param)
+    w = torch.rand(1, 46, 66, 4, dtype=torch.float64, generator=g)
+    wa = torch.rand(1, 46, 66, 1, dtype=torch.float64, generator=g)
 
-    def loss(m):
-        return (rasterization(m, *scene[1:], 66, 46)[0] * w).sum()
+    def loss(x):
+        args = scene[:param] + [x] + scene[param + 1:]
+        render, alpha, _ = rasterization(*args, 66, 46, render_mode="RGB+ED")
+        return (render * w).sum() + (alpha * wa).sum()
 
-    loss(means).backward()
+    x = scene[param].clone().requires_grad_(True)
+    loss(x).backward()
     eps = 1e-6
-    for i, j in [(0, 0), (5, 1), (17, 2)]:
-        mp, mm = scene[0].clone(), scene[0].clone()
-        mp[i, j] += eps
-        mm[i, j] -= eps
-        fd = (loss(mp) - loss(mm)) / (2 * eps)
-        assert torch.isclose(means.grad[i, j], fd, rtol=1e-3, atol=1e-6), (i, j, means.grad[i, j], fd)
+    for i in (0, 5, 17, 33):
+        j = i % x.shape[1] if x.dim() > 1 else None
+        at = (i, j) if j is not None else (i,)
+        xp, xm = scene[param].clone(), scene[param].clone()
+        xp[at] += eps
+        xm[at] -= eps
+        fd = (loss(xp) - loss(xm)) / (2 * eps)
+        assert torch.isclose(x.grad[at], fd, rtol=1e-3, atol=1e-6), (at, x.grad[at], fd)
 
 
 @pytest.mark.parametrize("depth", [1e-9, 0.0, -1e-9])

@@ -5,8 +5,8 @@ pure-torch helpers, so `meta` (notably `radii`, [C,N] in gsplat 1.4 and [C,N,2] 
 gsplat's layout and its DefaultStrategy densifies with it; radii get gsplat 1.5's opacity-aware bound.
 Compositing is tiled like gsplat's CUDA kernel: each 16x16 tile composites only the Gaussians whose box
 touches it, front to back, with the kernel's constants (alpha <= 0.999, skip alpha < 1/255, stop before
-transmittance would fall to 1e-4). Everything is differentiable through autograd. Memory is bounded by
-processing tiles in chunks of similar Gaussian counts.
+transmittance would fall to 1e-4). Compositing has a hand-written backward (`_TileComposite`); projection
+and SH go through autograd. Memory is bounded by processing tiles in chunks of similar Gaussian counts.
 """
 
 from __future__ import annotations
@@ -144,6 +144,69 @@ def _tile_chunks(per_tile: Tensor, pixels_per_tile: int, max_pairs: int, fill: f
     return chunks
 
 
+class _TileComposite(torch.autograd.Function):
+    """Front-to-back compositing of a chunk of tiles, each with K Gaussians in depth order, with a
+    hand-written backward (as gsplat's kernel has): autograd through cumprod, exp and the masks kept
+    a dozen [T,K,P] tensors per chunk and took most of a training step's time.
+
+    Forward, per pixel p of a tile and Gaussian k (kernel constants, see the module docstring):
+        sigma = a/2 dx^2 + c/2 dy^2 + b dx dy (separable over the tile's columns x and rows y)
+        alpha_k = min(opacity_k exp(-sigma_k), ALPHA_MAX), set to 0 where sigma < 0 or alpha < ALPHA_MIN
+        w_k = alpha_k prod_{j<k} (1 - alpha_j), set to 0 from the Gaussian that takes it to T_MIN or below
+        image = sum_k w_k f_k, alpha = sum_k w_k
+    Backward, with v_k = dL/dimage . f_k + dL/dalpha:
+        dL/df_k = sum_p w_k dL/dimage,
+        dL/dalpha_k = v_k T_k - sum_{j>k} v_j w_j / (1 - alpha_k)   (T_k the transmittance before k)
+    and through alpha only where it was neither clamped nor dropped (autograd's gradients of the same
+    forward, to rounding)."""
+
+    @staticmethod
+    def forward(ctx, dx: Tensor, dy: Tensor, conics: Tensor, opac: Tensor, feats: Tensor) -> Tuple[Tensor, Tensor]:
+        """dx, dy [T,K,S] (S = tile size) pixel-centre offsets from each Gaussian's mean along the tile's
+        columns and rows; conics [T,K,3] (a, b, c); opac [T,K] (0 for padding); feats [T,K,D].
+        Returns image [T,P,D] and alpha [T,P], P = S*S pixels, rows first."""
+        # Full-size [T,K,P] work is done in place: on a CPU it is bound by memory traffic.
+        a, b, c = conics.unbind(-1)
+        sx, sy = dx.square().mul_(0.5 * a[..., None]), dy.square().mul_(0.5 * c[..., None])  # [T,K,S]
+        sigma = torch.add(sy[..., :, None], sx[..., None, :])
+        sigma = sigma.addcmul_((b[..., None] * dx)[..., None, :], dy[..., :, None]).flatten(-2)
+        alpha = sigma.clamp_min(0).neg_().exp_().mul_(opac[..., None]).clamp_max_(ALPHA_MAX)
+        alpha.masked_fill_((sigma < 0) | (alpha < ALPHA_MIN), 0.0)
+        trans_incl = torch.rsub(alpha, 1.0).cumprod_(dim=1)
+        trans = torch.ones_like(alpha)
+        trans[:, 1:] = trans_incl[:, :-1]
+        trans.masked_fill_(trans_incl <= T_MIN, 0.0)  # T_k, 0 once the kernel stops
+        weights = alpha * trans
+        ctx.save_for_backward(dx, dy, conics, opac, feats, alpha, trans)
+        return torch.einsum("tkp,tkd->tpd", weights, feats), weights.sum(dim=1)
+
+    @staticmethod
+    def backward(ctx, g_img: Tensor, g_alpha: Tensor):
+        dx, dy, conics, opac, feats, alpha, trans = ctx.saved_tensors
+        weights = alpha * trans
+        g_feats = torch.einsum("tkp,tpd->tkd", weights, g_img)
+        v = torch.einsum("tkd,tpd->tkp", feats, g_img).add_(g_alpha[:, None, :])
+        vw = weights.mul_(v)
+        # sum_{j>k} v_j w_j, as the suffix sum less its own term: that term carries T_k, so the difference
+        # loses no precision that matters next to it.
+        later = vw.flip(1).cumsum_(1).flip(1).sub_(vw)
+        g = v.mul_(trans).sub_(later.div_(torch.rsub(alpha, 1.0)))
+        # dL/dlog(alpha), through alpha = opacity exp(-sigma) where it was neither dropped (alpha = 0,
+        # so the product is 0) nor clamped to ALPHA_MAX.
+        g.mul_(alpha).masked_fill_(alpha >= ALPHA_MAX, 0.0)
+        g_opac = g.sum(-1) / torch.where(opac > 0, opac, torch.ones_like(opac))
+        S = dx.shape[-1]
+        g = g.unflatten(-1, (S, S))  # -dL/dsigma [T,K,S(y),S(x)]
+        a, b, c = conics.unbind(-1)
+        col, row = g.sum(-2), g.sum(-1)  # [T,K,S]: summed over rows (per column x), over columns (per row y)
+        g_dx_row = torch.einsum("tkyx,tkx->tky", g, dx)  # sum_x g dx, per row
+        g_dy_col = torch.einsum("tkyx,tky->tkx", g, dy)  # sum_y g dy, per column
+        g_conics = -torch.stack([0.5 * (col * dx * dx).sum(-1), (g_dx_row * dy).sum(-1), 0.5 * (row * dy * dy).sum(-1)], -1)
+        g_dx = -(a[..., None] * dx * col + b[..., None] * g_dy_col)
+        g_dy = -(c[..., None] * dy * row + b[..., None] * g_dx_row)
+        return g_dx, g_dy, g_conics, g_opac, g_feats
+
+
 def _composite_one_camera(
     means2d: Tensor,
     conics: Tensor,
@@ -186,28 +249,12 @@ def _composite_one_camera(
         valid = k[None, :] < per_tile[tiles, None]  # [T,K]
         idx = (tile_start[tiles, None] + k[None, :]).clamp(max=max(len(gauss_ids) - 1, 0))
         g = gauss_ids[idx]  # [T,K]
-        # The quadratic form is separable over the tile's columns x and rows y:
-        # sigma[y,x] = a/2 dx^2 + c/2 dy^2 + b dx dy, so only its last two terms are [T,K,P]-sized.
         m = means2d[g]  # [T,K,2]
-        dx = tx[tiles, None, None] + offs - m[..., :1]  # [T,K,S]
-        dy = ty[tiles, None, None] + offs - m[..., 1:]
-        a, b, c = conics[g].unbind(-1)  # [T,K]
-        sx, sy = 0.5 * a[..., None] * dx * dx, 0.5 * c[..., None] * dy * dy  # [T,K,S]
-        sigma = (sy[..., :, None] + sx[..., None, :] + (b[..., None] * dx)[..., None, :] * dy[..., :, None])
-        sigma = sigma.flatten(-2)  # [T,K,P], rows first like the pixel layout
-        # Padding entries get opacity 0, so alpha < 1/255 drops them. Clamping sigma before exp keeps
-        # masked-out entries finite: exp(-sigma) of a far-off pixel would be inf, and where() would then
-        # pass inf * 0 = NaN back to the parameters.
-        opac = opacities[g]
-        opac = torch.where(valid, opac, torch.zeros_like(opac))
-        alpha = torch.clamp_max(opac[..., None] * torch.exp(-sigma.clamp_min(0)), ALPHA_MAX)
-        alpha = torch.where((sigma >= 0) & (alpha >= ALPHA_MIN), alpha, torch.zeros_like(alpha))
-        trans_incl = torch.cumprod(1.0 - alpha, dim=1)  # [T,K,P]
-        trans_excl = torch.cat([torch.ones_like(trans_incl[:, :1]), trans_incl[:, :-1]], dim=1)
-        # The kernel stops before the Gaussian that would take transmittance to T_MIN or below.
-        weights = alpha * trans_excl * (trans_incl > T_MIN).to(dtype)
-        out_img[tiles] = torch.einsum("tkp,tkd->tpd", weights, features[g])
-        out_alpha[tiles] = weights.sum(dim=1)
+        img, alpha_sum = _TileComposite.apply(
+            tx[tiles, None, None] + offs - m[..., :1],  # dx [T,K,S]: along the tile's columns
+            ty[tiles, None, None] + offs - m[..., 1:],  # dy [T,K,S]: along its rows
+            conics[g], torch.where(valid, opacities[g], opacities.new_zeros(())), features[g])  # padding: opacity 0
+        out_img[tiles], out_alpha[tiles] = img, alpha_sum
 
     def untile(x: Tensor) -> Tensor:
         x = x.reshape(th, tw, tile_size, tile_size, -1).permute(0, 2, 1, 3, 4)
