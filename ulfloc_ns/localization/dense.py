@@ -60,23 +60,40 @@ class DenseMatchConfig:
 def dual_softmax_mnn(a: Tensor, b: Tensor, temperature: float, threshold: float, valid_b=None) -> Tuple[Tensor, Tensor, Tensor]:
     """Mutual nearest neighbours under dual-softmax confidence, batched.
 
+    The confidence softmax_rows(S) * softmax_cols(S) = exp(2 S - lse_row - lse_col) is never formed: its
+    argmax along a row is that of S - lse_col / 2, its maximum along a column that of S - lse_row / 2,
+    and only the mutual pairs get their confidence. Full-size work goes through one reused buffer (on a
+    CPU, allocating [N,M] tensors cost as much as computing them).
+
     Args:
         a: [B,N,D], b: [B,M,D] L2-normalised features; valid_b: [B,M] bool (invalid columns never match).
     Returns:
-        batch ids, row ids, column ids of the matches.
+        batch ids, row ids, column ids of the matches (ordered by batch, then row).
     """
-    sim = a @ b.transpose(1, 2) / temperature
+    # (S - 1) / T <= 0 for unit vectors: exp cannot overflow, and underflows only below -2/T.
+    sim = torch.baddbmm(a.new_full((1, 1, 1), -1.0 / temperature), a, b.transpose(1, 2), alpha=1.0 / temperature)
     if valid_b is not None:
-        sim = sim.masked_fill(~valid_b[:, None, :], float("-inf"))
-    conf = F.softmax(sim, 1) * F.softmax(sim, 2)
-    conf = torch.nan_to_num(conf, nan=0.0)
-    row = conf.argmax(2, keepdim=True)
-    col = conf.argmax(1, keepdim=True)
-    mutual = torch.zeros_like(conf, dtype=torch.bool)
-    mutual.scatter_(2, row, True)
-    mutual &= torch.zeros_like(mutual).scatter_(1, col, True)
-    mutual &= conf > threshold
-    return torch.nonzero(mutual, as_tuple=True)
+        sim.masked_fill_(~valid_b[:, None, :], float("-inf"))
+    if 2.0 / temperature < 80.0:
+        buf = torch.exp(sim)
+        lse_row, lse_col = buf.sum(2).log_(), buf.sum(1).log_()  # [B,N], [B,M]
+    else:  # so low a temperature that exp could underflow to 0 for a whole row
+        buf = torch.empty_like(sim)
+        lse_row, lse_col = torch.logsumexp(sim, 2), torch.logsumexp(sim, 1)
+    lse_col.masked_fill_(torch.isneginf(lse_col), float("inf"))  # an invalid column: confidence 0
+    best_col = torch.sub(sim, 0.5 * lse_col[:, None, :], out=buf).argmax(2)  # [B,N]
+    torch.sub(sim, 0.5 * lse_row[:, :, None], out=buf)
+    mutual = torch.gather(buf, 2, best_col[..., None])[..., 0] == torch.gather(buf.amax(1), 1, best_col)
+    # Rows tied for a column's maximum (identical features): only the first, the one argmax would pick.
+    rows = torch.arange(sim.shape[1], device=sim.device).expand_as(best_col)
+    first = torch.full_like(lse_col, sim.shape[1], dtype=torch.long).scatter_reduce_(
+        1, best_col, torch.where(mutual, rows, sim.shape[1]), "amin")
+    mutual &= torch.gather(first, 1, best_col) == rows
+    bi, ri = torch.nonzero(mutual, as_tuple=True)
+    ci = best_col[bi, ri]
+    conf = torch.exp(2 * sim[bi, ri, ci] - lse_row[bi, ri] - lse_col[bi, ci])
+    keep = conf > threshold
+    return bi[keep], ri[keep], ci[keep]
 
 
 def dense_matches(fq_raw: Tensor, fr_raw: Tensor, render_alpha: Tensor, cfg: DenseMatchConfig,
