@@ -54,9 +54,10 @@ def test_matches_dense_reference():
 
 def test_independent_of_tile_size_and_chunking():
     scene = random_scene(n=2000, seed=1)
-    a, _, _ = rasterization(*scene, 66, 46, render_mode="RGB+ED")
+    a, _, _ = rasterization(*scene, 66, 46, render_mode="RGB+ED", tile_size=16)
     b, _, _ = rasterization(*scene, 66, 46, render_mode="RGB+ED", tile_size=8, max_pairs=5000)
-    assert (a - b).abs().max() < 1e-5
+    c, _, _ = rasterization(*scene, 66, 46, render_mode="RGB+ED", tile_size=4)
+    assert (a - b).abs().max() < 1e-5 and (a - c).abs().max() < 1e-5
 
 
 def test_expected_depth_and_background():

@@ -3,7 +3,7 @@
 Projection and spherical harmonics (of the visible Gaussians only, as in gsplat) are gsplat's own
 pure-torch helpers, so `meta` (notably `radii`, [C,N] in gsplat 1.4 and [C,N,2] in 1.5) has the installed
 gsplat's layout and its DefaultStrategy densifies with it; radii get gsplat 1.5's opacity-aware bound.
-Compositing is tiled like gsplat's CUDA kernel: each 16x16 tile composites only the Gaussians whose box
+Compositing is tiled like gsplat's CUDA kernel: each tile composites only the Gaussians whose box
 touches it, front to back, with the kernel's constants (alpha <= 0.999, skip alpha < 1/255, stop before
 transmittance would fall to 1e-4). Compositing has a hand-written backward (`_TileComposite`); projection
 and SH go through autograd. Memory is bounded by processing tiles in chunks of similar Gaussian counts.
@@ -278,7 +278,7 @@ def rasterization(
     eps2d: float = 0.3,
     sh_degree: Optional[int] = None,
     packed: bool = False,
-    tile_size: int = 16,
+    tile_size: int = 8,
     backgrounds: Optional[Tensor] = None,
     render_mode: RenderMode = "RGB",
     absgrad: bool = False,
@@ -295,6 +295,8 @@ def rasterization(
         backgrounds: [C,D] added to the colour channels where the image is not opaque.
         absgrad: attach `means2d.absgrad`. Autograd gives the summed gradient, not gsplat's sum of
             per-pixel absolute values, so this is |grad| (documented approximation for CPU training).
+        tile_size: pixels per tile side. The image does not depend on it; 8 (gsplat's kernel uses 16) is
+            1.3-1.7x faster on a CPU, as fewer of a tile's pixels lie outside its small Gaussians.
         max_pairs: bound on (Gaussian, pixel) pairs held at once; memory grows linearly with it.
     Returns:
         render [C,H,W,X], alphas [C,H,W,1], meta with gsplat's keys (means2d retains its grad).
