@@ -75,6 +75,9 @@ class Benchmark:
     """throughput stage: render-and-match rounds to measure (direct alignment as ns-localize's default)."""
     throughput_workers: Tuple[int, ...] = (1, 4, 16)
     """throughput stage: queries in flight (ns-localize --workers); 1 is the serial loop."""
+    throughput_paper: bool = True
+    """throughput stage: also the paper's pipeline (one render-and-match round, nothing after it), the
+    configuration of #15's first measurement and its 30 queries/s target."""
     speed_steps: int = 3000
     """train-speed stage: iterations of stock splatfacto and of ulfloc, trained one after the other."""
     cache_dir: Optional[Path] = None
@@ -203,10 +206,21 @@ def stage_landmarks(b: Benchmark, res: Results, tm) -> None:
         res.put(timed(b.device, run), "landmarks", name)
 
 
+def variant_config(name: str):
+    """ns-localize's settings for a LOCALIZE_VARIANTS entry (its landmark variant aside)."""
+    from ulfloc_ns.localization.localizer import LocalizeConfig
+
+    _, iters, use_lgcv, align_rounds, views = LOCALIZE_VARIANTS[name]
+    cfg = LocalizeConfig()
+    cfg.refine.iters, cfg.refine.dense.use_lgcv, cfg.refine.align.rounds = iters, use_lgcv, align_rounds
+    cfg.refine.references.views = views
+    return cfg
+
+
 def stage_localize(b: Benchmark, res: Results, tm) -> None:
     from ulfloc_ns.features import load_extractor
     from ulfloc_ns.landmarks.io import Landmarks
-    from ulfloc_ns.localization.localizer import LocalizeConfig, Localizer
+    from ulfloc_ns.localization.localizer import Localizer
     from ulfloc_ns.localization.queries import split_queries
     from ulfloc_ns.localization.run import describe_run, run_queries
 
@@ -217,9 +231,7 @@ def stage_localize(b: Benchmark, res: Results, tm) -> None:
         if res.get("localize", name) is not None:
             continue
         lm = Landmarks.load(b.out / "landmarks" / f"{lm_name}.pt")
-        cfg = LocalizeConfig()
-        cfg.refine.iters, cfg.refine.dense.use_lgcv, cfg.refine.align.rounds = iters, use_lgcv, align_rounds
-        cfg.refine.references.views = views
+        cfg = variant_config(name)
         features = lm.info.get("features", "xfeat")
         if features not in extractors:
             extractors[features] = load_extractor(features, cfg.num_keypoints, device=b.device)
@@ -253,17 +265,21 @@ def stage_throughput(b: Benchmark, res: Results, tm) -> None:
 
     base = split_queries(tm.split_outputs("test"))
     queries = [replace(base[i % len(base)], index=i) for i in range(b.throughput_queries)]
-    for rounds in b.throughput_rounds:
-        # The serial loop (nothing read ahead) first: the reference for speed and poses.
-        # On a GPU, the pipelined runs again with a CUDA stream per worker (`localized(streams=True)`).
-        runs = [(f"rounds{rounds}-serial", 1, 0, False)] + [(f"rounds{rounds}-workers{w}", w, 2, False)
-                                                            for w in b.throughput_workers]
-        if b.device.startswith("cuda"):
-            runs += [(f"rounds{rounds}-workers{w}-streams", w, 2, True) for w in b.throughput_workers if w > 1]
-        if all(res.get("throughput", k) is not None for k, *_ in runs):
-            continue
+    configs = []
+    for rounds in b.throughput_rounds:  # ns-localize's defaults with `rounds` render-and-match rounds
         cfg = LocalizeConfig()
         cfg.refine.iters = rounds
+        configs.append((f"rounds{rounds}", cfg))
+    if b.throughput_paper:
+        configs.append(("paper", variant_config("paper")))
+    for name, cfg in configs:
+        # The serial loop (nothing read ahead) first: the reference for speed and poses.
+        # On a GPU, the pipelined runs again with a CUDA stream per worker (`localized(streams=True)`).
+        runs = [(f"{name}-serial", 1, 0, False)] + [(f"{name}-workers{w}", w, 2, False) for w in b.throughput_workers]
+        if b.device.startswith("cuda"):
+            runs += [(f"{name}-workers{w}-streams", w, 2, True) for w in b.throughput_workers if w > 1]
+        if all(res.get("throughput", k) is not None for k, *_ in runs):
+            continue
         loc = Localizer.from_map(tm, b.out / "landmarks" / "kc-gwff.pt", cfg)
         loc.localize(queries[0])  # warm-up
         serial = None
@@ -384,7 +400,7 @@ def markdown(res: Results, b: Benchmark) -> str:
         lines += ["| " + " | ".join(r) + " |" for r in rows]
         lines.append("")
     if "throughput" in d:
-        lines += ["| render-and-match rounds, workers | queries | queries/s | GPU busy | peak alloc MiB | "
+        lines += ["| configuration, workers | queries | queries/s | GPU busy | peak alloc MiB | "
                   "max pose difference vs serial |", "|---|---|---|---|---|---|"]
         lines += [f"| {k} | {v['queries']} | {v['queries_per_second']:.2f} | {_fmt(v.get('gpu_busy_fraction'), '.2f')} | "
                   f"{_fmt(v.get('peak_allocated_mib'), '.0f')} | {v['max_relative_pose_difference']:.2g} |"

@@ -48,7 +48,7 @@ def folder(localized, synthetic_root, tmp_path_factory):
     K = (synthetic_root / "sparse" / "0" / "cameras.txt").read_text().split()[2:]  # W H fx fy cx cy
     pinhole = " ".join(K)
     lines = ["\ufeff# queries of the synthetic room", f"good.png PINHOLE {pinhole}", f"my photo.png PINHOLE {pinhole}",
-             f"  # an indented comment", f"good.jpg PINHOLE {pinhole}", f"truncated.jpg PINHOLE {pinhole}",
+             "  # an indented comment", f"good.jpg PINHOLE {pinhole}", f"truncated.jpg PINHOLE {pinhole}",
              f"corrupt.png PINHOLE {pinhole}", f"noise.png PINHOLE {pinhole}", "tiny.png PINHOLE 8 8 7 7 4 4",
              f"foreign.png PINHOLE {pinhole}", f"zero.png PINHOLE 160 120 0 0 {K[4]} {K[5]}",
              f"negative.png PINHOLE 160 120 -130 -130 {K[4]} {K[5]}", f"nan.png PINHOLE 160 120 nan nan {K[4]} {K[5]}",
