@@ -4,8 +4,9 @@
 # 0. scripts/gpu_parity.py (our torch rasterizer against gsplat's kernels, seconds);
 # 1. #15's targets, first because a call may be the last the device budget allows: scripts/benchmark.py
 #    trains fox (x2: .data/fox2) and localizes with the method (ns-localize defaults), then measures the
-#    pipelined loop's queries/s on that map (0/1/3 render-and-match rounds x 1/4/16 workers, peak memory,
-#    GPU busy fraction) and stock splatfacto's training speed beside ulfloc's (3,000 iterations each);
+#    pipelined loop's queries/s on that map (0/1/3 render-and-match rounds with the other defaults, and the
+#    paper's pipeline, each x 1/4/16 workers, with and without a CUDA stream per worker; peak memory, GPU
+#    busy fraction) and stock splatfacto's training speed beside ulfloc's (3,000 iterations each);
 # 2. `ns-localize demo` on the GPU (3,000 steps); 3. on fox and on the real 7-Scenes redkitchen subset
 #    (.data/redkitchen, from scripts/slim_7scenes.py): the method, the same without the reference-view
 #    refinement, the fast path (only that stage after the coarse pose) and the paper's pipeline, then the
