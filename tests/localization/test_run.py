@@ -62,6 +62,9 @@ def test_summary_is_strict_json_with_units(tmp_path):
     s = json.loads(text)
     assert s["units"] == {"translation": "scene units", "rotation": "deg"} and s["thresholds"]["set"] == "indoor"
     assert s["final"]["median_translation"] is None and s["final"]["recall"]["0.05units/5deg"] == 0.2  # 1 of 5
+    # By the wall clock, not 1 / the stub's 0.5 s latency; a resumed run with nothing left reports none.
+    assert s["queries_per_second"] == pytest.approx(5 / s["wall_seconds"]) and s["queries_per_second"] > 2
+    assert run_queries(StubLocalizer(), queries(), tmp_path, RUN, scene_units=True)["queries_per_second"] is None
 
 
 def test_resuming_with_other_settings_is_refused(tmp_path):

@@ -5,7 +5,8 @@
     results.jsonl  one line per finished query, appended and flushed (what resuming reads)
     results.json   every query's result, in the order of the query list
     poses.txt      hloc's `name qw qx qy qz tx ty tz` (world-to-camera) for the localized queries
-    summary.json   strict JSON: medians, recalls, failures by kind, time per stage, with units named
+    summary.json   strict JSON: medians, recalls, failures by kind, time per query and stage, with units
+                   named, and this invocation's queries per second by the wall clock
 
 Under torchrun each process appends to `results.rank<r>.jsonl`; rank 0 merges every file into the
 outputs a single process writes. Every file is written whole (temporary file, then rename); the log
@@ -19,6 +20,7 @@ import hashlib
 import json
 import os
 import threading
+import time
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
@@ -179,9 +181,11 @@ def run_queries(localizer, queries: Sequence[Query], output_dir: Path, run: dict
     Returns:
         the summary (also in summary.json); None on ranks other than 0.
     """
+    t0 = time.perf_counter()
     guard(output_dir, run, write=shard.rank == 0)
     output_dir.mkdir(parents=True, exist_ok=True)
     done = read_done(output_dir)
+    before = set(done)
     log = output_dir / ("results.jsonl" if shard.world_size == 1 else f"results.rank{shard.rank}.jsonl")
     mine = [q for q in queries if shard.takes(q.index)]
     if progress:
@@ -210,6 +214,10 @@ def run_queries(localizer, queries: Sequence[Query], output_dir: Path, run: dict
     write_poses(output_dir / "poses.txt", {r.name: r.pose_w2c for r in results if r.success})
     write_json(output_dir / "results.json", [r.to_json() for r in results])
     summary = summarize_results(results, thresholds, scene_units)
+    # Throughput of this invocation, by the wall clock: with workers, queries overlap, so it is more than
+    # 1 / seconds_per_query (each query's own latency). Under torchrun rank 0 ends after every rank.
+    new, wall = sum(r.name not in before for r in results), time.perf_counter() - t0
+    summary.update(wall_seconds=wall, queries_per_second=new / wall if new else None)
     write_json(output_dir / "summary.json", summary)
     return summary
 
