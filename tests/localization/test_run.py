@@ -40,7 +40,7 @@ def test_resume_skips_queries_finished_by_any_rank(tmp_path):
     (tmp_path / "results.rank1.jsonl").write_text(json.dumps(done) + '\n{"name": "q3", "succ')
     stub = StubLocalizer()
     summary = run_queries(stub, queries(), tmp_path, RUN)
-    assert stub.calls == ["q0", "q2", "q3", "q4"]
+    assert sorted(stub.calls) == ["q0", "q2", "q3", "q4"]  # two workers: any order
     assert summary["failures"]["q1"] == "done by rank 1" and summary["num_queries"] == 5
     assert summary["failures_by_kind"] == {"coarse": 3, "input": 1}
     assert [r["name"] for r in json.loads((tmp_path / "results.json").read_text())] == [q.name for q in queries()]
@@ -52,7 +52,7 @@ def test_a_cut_line_is_removed_before_appending(tmp_path):
     stub = StubLocalizer()
     run_queries(stub, queries(3), tmp_path, RUN)
     lines = log.read_text().splitlines()
-    assert stub.calls == ["q0", "q2"] and len(lines) == 3 and all(json.loads(ln) for ln in lines)
+    assert sorted(stub.calls) == ["q0", "q2"] and len(lines) == 3 and all(json.loads(ln) for ln in lines)
 
 
 def test_summary_is_strict_json_with_units(tmp_path):

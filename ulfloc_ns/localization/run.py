@@ -170,7 +170,7 @@ def localized(localizer, queries: Sequence[Query], workers: int = 1, read_ahead:
 def run_queries(localizer, queries: Sequence[Query], output_dir: Path, run: dict,
                 thresholds: str = "indoor", scene_units: bool = False,
                 progress: Optional[Callable[[], None]] = None, shard: Shard = Shard(),
-                workers: int = 1, read_ahead: int = 2, streams: bool = False) -> Optional[dict]:
+                workers: int = 2, read_ahead: int = 2, streams: bool = False) -> Optional[dict]:
     """Localizes this process's share of `queries` not already finished in `output_dir`, then writes the
     outputs (rank 0).
 
