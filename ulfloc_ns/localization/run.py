@@ -37,6 +37,8 @@ from ..evaluation.metrics import summarize_results
 from .distributed import Shard
 
 RUN_FILE = "run.json"
+WORKERS = 2
+"""Queries in flight by default (ns-localize --workers): 20-25 % more queries per second than 1 on a 2-core CPU."""
 
 
 def sha256(path: Path) -> str:
@@ -170,7 +172,7 @@ def localized(localizer, queries: Sequence[Query], workers: int = 1, read_ahead:
 def run_queries(localizer, queries: Sequence[Query], output_dir: Path, run: dict,
                 thresholds: str = "indoor", scene_units: bool = False,
                 progress: Optional[Callable[[], None]] = None, shard: Shard = Shard(),
-                workers: int = 2, read_ahead: int = 2, streams: bool = False) -> Optional[dict]:
+                workers: int = WORKERS, read_ahead: int = 2, streams: bool = False) -> Optional[dict]:
     """Localizes this process's share of `queries` not already finished in `output_dir`, then writes the
     outputs (rank 0).
 

@@ -25,6 +25,7 @@ from typing_extensions import Annotated
 from ..common.errors import UserError, reported
 from ..landmarks.build import LandmarkConfig
 from ..localization.localizer import LocalizeConfig
+from ..localization.run import WORKERS
 
 CONSOLE = Console()
 Flat = tyro.conf.arg(name="")
@@ -129,7 +130,7 @@ class Localize:
     """Report translations in scene units (datasets without metric scale) instead of cm."""
     pictures: bool = False
     """Also write PNGs: query beside the render at the final pose with the coarse inliers, and the error curve."""
-    workers: int = 2
+    workers: int = WORKERS
     """Queries localized at once, in threads (one query's PnP, SIFT and reading overlap another's
     rendering and matching); the results do not depend on it. 2 gives 20-25 % more queries per second
     than 1 on a 2-core CPU."""
