@@ -45,11 +45,15 @@ def dense_reference(means, quats, scales, opac, colors, viewmats, Ks, W, H):
     return img.reshape(H, W, 3)
 
 
-def test_matches_dense_reference():
-    scene = random_scene()
-    out, alpha, _ = rasterization(*scene, 66, 46)
+@pytest.mark.parametrize("grad", [False, True])
+def test_matches_dense_reference(grad):
+    # Without a gradient the compositing takes its inference path (weights as transmittance differences);
+    # 2,000 Gaussians stop some pixels at the kernel's transmittance bound.
+    scene = random_scene(n=2000, seed=1)
     ref = dense_reference(*scene, 66, 46)
+    out, alpha, _ = rasterization(*[x.requires_grad_(grad) for x in scene], 66, 46)
     assert (out[0] - ref).abs().max() < 1e-5
+    assert out.requires_grad == grad
 
 
 def test_independent_of_tile_size_and_chunking():

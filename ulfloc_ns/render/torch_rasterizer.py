@@ -144,6 +144,41 @@ def _tile_chunks(per_tile: Tensor, pixels_per_tile: int, max_pairs: int, fill: f
     return chunks
 
 
+def _alphas(dx: Tensor, dy: Tensor, conics: Tensor, opac: Tensor) -> Tensor:
+    """alpha [T,K,P] of each Gaussian at each pixel of its tile (formula in `_TileComposite`), for
+    `composite_tiles`' arguments."""
+    # Full-size [T,K,P] work is done in place: on a CPU it is bound by memory traffic.
+    a, b, c = conics.unbind(-1)
+    sx, sy = dx.square().mul_(0.5 * a[..., None]), dy.square().mul_(0.5 * c[..., None])  # [T,K,S]
+    sigma = torch.add(sy[..., :, None], sx[..., None, :])
+    sigma = sigma.addcmul_((b[..., None] * dx)[..., None, :], dy[..., :, None]).flatten(-2)
+    alpha = sigma.clamp_min(0).neg_().exp_().mul_(opac[..., None]).clamp_max_(ALPHA_MAX)
+    return alpha.masked_fill_((sigma < 0) | (alpha < ALPHA_MIN), 0.0)
+
+
+def composite_tiles(dx: Tensor, dy: Tensor, conics: Tensor, opac: Tensor, feats: Tensor) -> Tuple[Tensor, Tensor]:
+    """Front-to-back compositing of a chunk of tiles (`_TileComposite`, whose backward it has when a
+    gradient is wanted).
+
+    Args:
+        dx, dy: [T,K,S] (S = tile size) pixel-centre offsets from each Gaussian's mean along the tile's
+            columns and rows. conics: [T,K,3] (a, b, c). opac: [T,K] (0 for padding). feats: [T,K,D].
+    Returns:
+        image [T,P,D] and alpha [T,P], P = S*S pixels, rows first.
+    """
+    if torch.is_grad_enabled() and any(x.requires_grad for x in (dx, dy, conics, opac, feats)):
+        return _TileComposite.apply(dx, dy, conics, opac, feats)
+    # Renders for localization keep nothing for a backward: w_k = T_k - T_{k+1} is one pass over the
+    # products, where the training forward's separate T_k and w_k = alpha_k T_k take four (15-20 % of a
+    # 640x480 render on a CPU).
+    trans = _alphas(dx, dy, conics, opac).neg_().add_(1.0).cumprod_(dim=1)  # after each Gaussian
+    weights = torch.empty_like(trans)
+    weights[:, :1] = 1.0 - trans[:, :1]
+    torch.sub(trans[:, :-1], trans[:, 1:], out=weights[:, 1:])
+    weights.masked_fill_(trans <= T_MIN, 0.0)  # the kernel stops before such a Gaussian
+    return torch.einsum("tkp,tkd->tpd", weights, feats), weights.sum(dim=1)
+
+
 class _TileComposite(torch.autograd.Function):
     """Front-to-back compositing of a chunk of tiles, each with K Gaussians in depth order, with a
     hand-written backward (as gsplat's kernel has): autograd through cumprod, exp and the masks kept
@@ -162,16 +197,8 @@ class _TileComposite(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, dx: Tensor, dy: Tensor, conics: Tensor, opac: Tensor, feats: Tensor) -> Tuple[Tensor, Tensor]:
-        """dx, dy [T,K,S] (S = tile size) pixel-centre offsets from each Gaussian's mean along the tile's
-        columns and rows; conics [T,K,3] (a, b, c); opac [T,K] (0 for padding); feats [T,K,D].
-        Returns image [T,P,D] and alpha [T,P], P = S*S pixels, rows first."""
-        # Full-size [T,K,P] work is done in place: on a CPU it is bound by memory traffic.
-        a, b, c = conics.unbind(-1)
-        sx, sy = dx.square().mul_(0.5 * a[..., None]), dy.square().mul_(0.5 * c[..., None])  # [T,K,S]
-        sigma = torch.add(sy[..., :, None], sx[..., None, :])
-        sigma = sigma.addcmul_((b[..., None] * dx)[..., None, :], dy[..., :, None]).flatten(-2)
-        alpha = sigma.clamp_min(0).neg_().exp_().mul_(opac[..., None]).clamp_max_(ALPHA_MAX)
-        alpha.masked_fill_((sigma < 0) | (alpha < ALPHA_MIN), 0.0)
+        """`composite_tiles`' arguments and results, with what the backward needs saved."""
+        alpha = _alphas(dx, dy, conics, opac)
         trans_incl = torch.rsub(alpha, 1.0).cumprod_(dim=1)
         trans = torch.ones_like(alpha)
         trans[:, 1:] = trans_incl[:, :-1]
@@ -250,7 +277,7 @@ def _composite_one_camera(
         idx = (tile_start[tiles, None] + k[None, :]).clamp(max=max(len(gauss_ids) - 1, 0))
         g = gauss_ids[idx]  # [T,K]
         m = means2d[g]  # [T,K,2]
-        img, alpha_sum = _TileComposite.apply(
+        img, alpha_sum = composite_tiles(
             tx[tiles, None, None] + offs - m[..., :1],  # dx [T,K,S]: along the tile's columns
             ty[tiles, None, None] + offs - m[..., 1:],  # dy [T,K,S]: along its rows
             conics[g], torch.where(valid, opacities[g], opacities.new_zeros(())), features[g])  # padding: opacity 0
