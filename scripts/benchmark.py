@@ -48,6 +48,7 @@ LANDMARK_VARIANTS = {"kc-gwff": ("kc", "gwff"), "random-gwff": ("random", "gwff"
 _ROUNDS, _ALIGN, _VIEWS = RefineConfig().iters, AlignConfig().rounds, ReferenceConfig().views
 LOCALIZE_VARIANTS = {"ulfloc": ("kc-gwff", _ROUNDS, True, _ALIGN, _VIEWS), "paper": ("kc-gwff", 1, True, 0, 0),
                      "no-references": ("kc-gwff", _ROUNDS, True, _ALIGN, 0),
+                     "no-align": ("kc-gwff", _ROUNDS, True, 0, _VIEWS),
                      "coarse-references": ("kc-gwff", 0, True, 0, _VIEWS),
                      "align-only": ("kc-gwff", 0, True, _ALIGN, 0), "coarse-only": ("kc-gwff", 0, True, 0, 0),
                      "paper-iters-3": ("kc-gwff", 3, True, 0, 0), "no-lgcv": ("kc-gwff", _ROUNDS, False, _ALIGN, _VIEWS),
