@@ -3,7 +3,7 @@
 # call (each call then only waits and copies the results out: scripts/gpu_poll.sh does both).
 # 0. scripts/gpu_parity.py (our torch rasterizer against gsplat's kernels, seconds);
 # 1. #15's targets, first because a call may be the last the device budget allows: scripts/benchmark.py
-#    trains fox (x2: .data/fox2) and localizes with the method (ns-localize defaults), then measures the
+#    trains fox (x2: .data/fox2) for 30k iterations (the target: <= 5 minutes) and localizes with the method (ns-localize defaults), then measures the
 #    pipelined loop's queries/s on that map (0/1/3 render-and-match rounds with the other defaults, and the
 #    paper's pipeline, each x 1/4/16 workers, with and without a CUDA stream per worker; peak memory, GPU
 #    busy fraction) and stock splatfacto's training speed beside ulfloc's (3,000 iterations each);
@@ -20,7 +20,7 @@ stamp start "$(nvidia-smi --query-gpu=name --format=csv,noheader)"
 [ -f .bench/parity.json ] || python3 scripts/gpu_parity.py --out .bench/parity.json > .bench/parity.log 2>&1
 stamp parity
 STAGES=(--stages train landmarks localize)
-FOX=(--out .bench/fox --steps "${FOX_STEPS:-15000}" --scene-units posed-colmap-data --data .data/fox2
+FOX=(--out .bench/fox --steps "${FOX_STEPS:-30000}" --scene-units posed-colmap-data --data .data/fox2
      --cache-dir .bench/cache-fox)
 KITCHEN=(--out .bench/redkitchen --steps "${KITCHEN_STEPS:-15000}" sevenscenes-data --data .data/redkitchen
          --seed-stride 1 --cache-dir .bench/cache-redkitchen)
