@@ -262,6 +262,7 @@ def stage_throughput(b: Benchmark, res: Results, tm) -> None:
 
     from ulfloc_ns.localization.localizer import LocalizeConfig, Localizer
     from ulfloc_ns.localization.queries import split_queries
+    from ulfloc_ns.localization.batching import batched
     from ulfloc_ns.localization.run import localized
 
     base = split_queries(tm.split_outputs("test"))
@@ -274,18 +275,24 @@ def stage_throughput(b: Benchmark, res: Results, tm) -> None:
     if b.throughput_paper:
         configs.append(("paper", variant_config("paper")))
     for name, cfg in configs:
-        # The serial loop (nothing read ahead) first: the reference for speed and poses.
-        # On a GPU, the pipelined runs again with a CUDA stream per worker (`localized(streams=True)`).
-        runs = [(f"{name}-serial", 1, 0, False)] + [(f"{name}-workers{w}", w, 2, False) for w in b.throughput_workers]
+        # The serial loop (nothing read ahead) first: the reference for speed and poses. On a GPU, the
+        # pipelined runs again with a CUDA stream per worker (`localized(streams=True)`), and with the
+        # workers' network calls and renders batched (`batch`, as many as there are workers).
+        runs = [(f"{name}-serial", 1, 0, False, 1)] + [(f"{name}-workers{w}", w, 2, False, 1) for w in b.throughput_workers]
         if b.device.startswith("cuda"):
-            runs += [(f"{name}-workers{w}-streams", w, 2, True) for w in b.throughput_workers if w > 1]
+            runs += [(f"{name}-workers{w}-streams", w, 2, True, 1) for w in b.throughput_workers if w > 1]
+            runs += [(f"{name}-workers{w}-batch{w}", w, 2, False, w) for w in b.throughput_workers if w > 1]
         if all(res.get("throughput", k) is not None for k, *_ in runs):
             continue
         loc = Localizer.from_map(tm, b.out / "landmarks" / "kc-gwff.pt", cfg)
         loc.localize(queries[0])  # warm-up
         serial = None
-        for key, workers, read_ahead, streams in runs:
-            out = timed(b.device, lambda: {"results": list(localized(loc, queries, workers, read_ahead, streams))})
+        for key, workers, read_ahead, streams, batch in runs:
+            with batched(loc, batch) as batchers:  # as localized(batch=...), keeping the batch sizes
+                out = timed(b.device, lambda: {"results": list(localized(loc, queries, workers, read_ahead, streams))})
+            if batchers:
+                out["mean_batch"] = {k: sum(n * c for n, c in bt.sizes.items()) / max(1, sum(bt.sizes.values()))
+                                     for k, bt in zip(("network", "render"), batchers)}
             poses = [r.pose_w2c for r in out.pop("results")]
             serial = serial if serial is not None else poses
             diff = [float(np.abs(p - q).max() / max(1.0, np.abs(q).max())) for p, q in zip(poses, serial)
@@ -293,7 +300,8 @@ def stage_throughput(b: Benchmark, res: Results, tm) -> None:
             res.put({**out, "queries": len(queries), "queries_per_second": len(queries) / out["seconds"],
                      "localized": sum(p is not None for p in poses),
                      "same_successes": [p is None for p in poses] == [q is None for q in serial],
-                     "max_relative_pose_difference": max(diff, default=0.0)}, "throughput", key)
+                     "max_relative_pose_difference": max(diff, default=0.0),
+                     "median_relative_pose_difference": float(np.median(diff)) if diff else 0.0}, "throughput", key)
 
 
 def stage_train_speed(b: Benchmark, res: Results) -> None:
@@ -402,9 +410,11 @@ def markdown(res: Results, b: Benchmark) -> str:
         lines.append("")
     if "throughput" in d:
         lines += ["| configuration, workers | queries | queries/s | GPU busy | peak alloc MiB | "
-                  "max pose difference vs serial |", "|---|---|---|---|---|---|"]
+                  "pose difference vs serial, median / max | mean batch (network, render) |", "|---|---|---|---|---|---|---|"]
         lines += [f"| {k} | {v['queries']} | {v['queries_per_second']:.2f} | {_fmt(v.get('gpu_busy_fraction'), '.2f')} | "
-                  f"{_fmt(v.get('peak_allocated_mib'), '.0f')} | {v['max_relative_pose_difference']:.2g} |"
+                  f"{_fmt(v.get('peak_allocated_mib'), '.0f')} | {_fmt(v.get('median_relative_pose_difference'), '.2g')} / "
+                  f"{v['max_relative_pose_difference']:.2g} | "
+                  + (" / ".join(f"{x:.1f}" for x in v["mean_batch"].values()) if "mean_batch" in v else "-") + " |"
                   for k, v in d["throughput"].items()]
         lines.append("")
     if "train_speed" in d:

@@ -7,7 +7,7 @@ are continuous pixel coordinates with pixel centres at +0.5; descriptors are L2-
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Callable, Optional, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -27,6 +27,18 @@ class Extractor(torch.nn.Module):
     name: str = ""
     dim: int = 0
     has_learned_fine: bool = False
+    batcher: Optional[Callable[..., Tuple[Tensor, ...]]] = None
+    """While set (`localization.batching.batched`), network calls of concurrent threads run as one batch."""
+
+    def _network(self, images: Tensor) -> Tuple[Tensor, ...]:
+        """The network's outputs, each [B,...], for images [B,3,H,W] in [0,1] (resizing included)."""
+        raise NotImplementedError
+
+    def _forward(self, images: Tensor) -> Tuple[Tensor, ...]:
+        """`_network`, through the batcher when one is set."""
+        if self.batcher is None:
+            return self._network(images)
+        return self.batcher((tuple(images.shape[1:]), images.dtype, images.device), images)
 
     def detect(self, image: Tensor) -> Keypoints:
         raise NotImplementedError

@@ -59,7 +59,7 @@ class SuperPoint(Extractor):
         self.max_keypoints, self.threshold = max_keypoints, detection_threshold
         self.nms_radius, self.border = nms_radius, border
 
-    def _forward(self, images: Tensor):
+    def _network(self, images: Tensor):
         H, W = images.shape[-2:]
         x = F.interpolate(images.to(self.device), (max(8, H // 8 * 8), max(8, W // 8 * 8)), mode="bilinear",
                           align_corners=False)

@@ -33,7 +33,7 @@ class XFeat(Extractor):
         self.max_keypoints = max_keypoints
         self.detection_threshold = detection_threshold
 
-    def _forward(self, images: Tensor):
+    def _network(self, images: Tensor):
         H, W = images.shape[-2:]
         size = (max(32, round(H / 32) * 32), max(32, round(W / 32) * 32))
         x = F.interpolate(images.to(self.device) * 255.0, size, mode="bilinear", align_corners=False)

@@ -34,6 +34,7 @@ from ..common.poses import write_poses
 from ..common.queries import Query
 from ..common.results import QueryResult, dumps, write_json
 from ..evaluation.metrics import summarize_results
+from .batching import batched
 from .distributed import Shard
 
 RUN_FILE = "run.json"
@@ -134,13 +135,17 @@ def _on_own_stream(localize: Callable[[Query], QueryResult], device: torch.devic
 
 
 def localized(localizer, queries: Sequence[Query], workers: int = 1, read_ahead: int = 2,
-              streams: bool = False) -> Iterator[QueryResult]:
+              streams: bool = False, batch: int = 1) -> Iterator[QueryResult]:
     """The results of `queries`, in their order. A background thread reads, decodes and undistorts the
     images of the next `workers + read_ahead` queries; `workers` threads localize that many queries at
     once (torch, OpenCV and poselib release the GIL, so one query's reading, SIFT and RANSAC overlap
     another's extraction and rendering). With `streams`, on a CUDA localizer (`localizer.device`), each
-    worker queues its kernels on its own stream. Each query's result is the serial loop's: the localizer
-    keeps no state between queries. At most `workers + read_ahead` images are in memory."""
+    worker queues its kernels on its own stream; with `batch` > 1 (a Localizer's), the workers' network
+    calls and renders that meet run in batches of up to `batch` (`batching.py`; not with `streams`).
+    Each query's result is the serial loop's (to rounding, with batches): the localizer keeps no state
+    between queries. At most `workers + read_ahead` images are in memory."""
+    if streams and batch > 1:
+        raise UserError("--streams and --batch > 1 do not combine: a batch runs on one worker's stream")
     if workers <= 1 and read_ahead <= 0:
         yield from (localizer.localize(q) for q in queries)
         return
@@ -157,29 +162,31 @@ def localized(localizer, queries: Sequence[Query], workers: int = 1, read_ahead:
             q.read_ahead(reader)
             jobs.append(pool.submit(localize, q))
 
-    try:
-        for _ in range(max(1, workers) + read_ahead):
-            submit()
-        while jobs:
-            result = jobs.popleft().result()
-            submit()
-            yield result
-    finally:  # an interruption or an error: queries not started are dropped, running ones finish
-        for ex in (pool, reader):
-            ex.shutdown(wait=True, cancel_futures=True)
+    with batched(localizer, min(batch, workers)):
+        try:
+            for _ in range(max(1, workers) + read_ahead):
+                submit()
+            while jobs:
+                result = jobs.popleft().result()
+                submit()
+                yield result
+        finally:  # an interruption or an error: queries not started are dropped, running ones finish
+            for ex in (pool, reader):
+                ex.shutdown(wait=True, cancel_futures=True)
 
 
 def run_queries(localizer, queries: Sequence[Query], output_dir: Path, run: dict,
                 thresholds: str = "indoor", scene_units: bool = False,
                 progress: Optional[Callable[[], None]] = None, shard: Shard = Shard(),
-                workers: int = WORKERS, read_ahead: int = 2, streams: bool = False) -> Optional[dict]:
+                workers: int = WORKERS, read_ahead: int = 2, streams: bool = False, batch: int = 1) -> Optional[dict]:
     """Localizes this process's share of `queries` not already finished in `output_dir`, then writes the
     outputs (rank 0).
 
     Args:
         localizer: anything with `localize(Query) -> QueryResult`.
         run: the run's description (see `describe_run`), kept in run.json and checked when resuming.
-        workers, read_ahead, streams: the pipeline of `localized` (the results do not depend on them).
+        workers, read_ahead, streams, batch: the pipeline of `localized` (the results do not depend on
+            them, but for rounding with batches).
     Returns:
         the summary (also in summary.json); None on ranks other than 0.
     """
@@ -194,7 +201,8 @@ def run_queries(localizer, queries: Sequence[Query], output_dir: Path, run: dict
         for _ in range(sum(q.name in done for q in mine)):
             progress()
     with _append(log) as f:
-        for result in localized(localizer, [q for q in mine if q.name not in done], workers, read_ahead, streams):
+        for result in localized(localizer, [q for q in mine if q.name not in done], workers, read_ahead, streams,
+                                batch):
             done[result.name] = result
             f.write((dumps(result.to_json()) + "\n").encode())
             f.flush()

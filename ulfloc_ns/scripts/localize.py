@@ -138,6 +138,10 @@ class Localize:
     """Queries whose images a background thread reads and undistorts ahead of the localizer."""
     streams: bool = False
     """On a GPU, each worker queues its kernels on a CUDA stream of its own (with --workers > 1)."""
+    batch: int = 1
+    """Up to this many workers' network calls and renders that meet run as one batch (with --workers > 1;
+    not with --streams); poses equal the serial loop's to rounding. Off until measured on a GPU: on a
+    2-core CPU it gains nothing."""
     device: Optional[str] = None
     """Torch device (default: cuda when available, else cpu; under torchrun cuda:LOCAL_RANK)."""
     data: Optional[Path] = None
@@ -176,7 +180,7 @@ class Localize:
                                 total=sum(shard.takes(q.index) for q in queries))
             summary = run_queries(loc, queries, self.output_dir, run, self.thresholds, self.scene_units,
                                   progress=lambda: bar.advance(task), shard=shard, workers=self.workers,
-                                  read_ahead=self.read_ahead, streams=self.streams)
+                                  read_ahead=self.read_ahead, streams=self.streams, batch=self.batch)
         shard.close()
         if summary is None:
             return None
