@@ -267,13 +267,12 @@ def stage_throughput(b: Benchmark, res: Results, tm) -> None:
 
     base = split_queries(tm.split_outputs("test"))
     queries = [replace(base[i % len(base)], index=i) for i in range(b.throughput_queries)]
-    configs = []
+    # The paper's pipeline first: #15's 30 queries/s target is set on it, and a GPU call may end early.
+    configs = [("paper", variant_config("paper"))] if b.throughput_paper else []
     for rounds in b.throughput_rounds:  # ns-localize's defaults with `rounds` render-and-match rounds
         cfg = LocalizeConfig()
         cfg.refine.iters = rounds
         configs.append((f"rounds{rounds}", cfg))
-    if b.throughput_paper:
-        configs.append(("paper", variant_config("paper")))
     for name, cfg in configs:
         # The serial loop (nothing read ahead) first: the reference for speed and poses. On a GPU, the
         # pipelined runs again with a CUDA stream per worker (`localized(streams=True)`), and with the
