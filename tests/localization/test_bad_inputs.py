@@ -208,6 +208,8 @@ def test_cli_errors_are_one_line_with_exit_code_2(localized, tmp_path, monkeypat
         (["localize", "--load-config", str(tmp_path / "nothing.yml"), "--output-dir", str(tmp_path / "o")],
          "nothing.yml: no such config file"),
         (["build-landmarks", "--load-config", str(config), "--features", "superpoint"], "SuperPoint weights not found"),
+        (["localize", "--load-config", str(config), "--output-dir", str(tmp_path / "o"), "--streams", "--batch", "2"],
+         "--streams and --batch > 1 do not combine"),
     ):
         monkeypatch.setattr(sys, "argv", ["ns-localize", *args])
         with pytest.raises(SystemExit) as e:

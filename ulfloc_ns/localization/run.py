@@ -134,6 +134,12 @@ def _on_own_stream(localize: Callable[[Query], QueryResult], device: torch.devic
     return run
 
 
+def check_pipeline(streams: bool, batch: int) -> None:
+    """Refuses pipeline settings that do not combine (a user error, before any work)."""
+    if streams and batch > 1:
+        raise UserError("--streams and --batch > 1 do not combine: a batch runs on one worker's stream")
+
+
 def localized(localizer, queries: Sequence[Query], workers: int = 1, read_ahead: int = 2,
               streams: bool = False, batch: int = 1) -> Iterator[QueryResult]:
     """The results of `queries`, in their order. A background thread reads, decodes and undistorts the
@@ -144,8 +150,7 @@ def localized(localizer, queries: Sequence[Query], workers: int = 1, read_ahead:
     calls and renders that meet run in batches of up to `batch` (`batching.py`; not with `streams`).
     Each query's result is the serial loop's (to rounding, with batches): the localizer keeps no state
     between queries. At most `workers + read_ahead` images are in memory."""
-    if streams and batch > 1:
-        raise UserError("--streams and --batch > 1 do not combine: a batch runs on one worker's stream")
+    check_pipeline(streams, batch)
     if workers <= 1 and read_ahead <= 0:
         yield from (localizer.localize(q) for q in queries)
         return

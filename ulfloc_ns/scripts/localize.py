@@ -159,10 +159,11 @@ class Localize:
         from ..localization.distributed import Shard
         from ..localization.localizer import Localizer
         from ..localization.queries import folder_queries, split_queries
-        from ..localization.run import describe_run, results_of, run_queries
+        from ..localization.run import check_pipeline, describe_run, results_of, run_queries
 
         if self.queries != "test" and self.intrinsics is None:
             raise UserError(f"{self.queries}: a query folder needs --intrinsics")
+        check_pipeline(self.streams, self.batch)
         shard = Shard.from_env()
         device = self.device or (f"cuda:{shard.local_rank}" if torch.cuda.is_available() else "cpu")
         tm = load_map(self.load_config, device, self.data)
