@@ -260,9 +260,9 @@ def stage_throughput(b: Benchmark, res: Results, tm) -> None:
 
     import numpy as np
 
+    from ulfloc_ns.localization.batching import batched
     from ulfloc_ns.localization.localizer import LocalizeConfig, Localizer
     from ulfloc_ns.localization.queries import split_queries
-    from ulfloc_ns.localization.batching import batched
     from ulfloc_ns.localization.run import localized
 
     base = split_queries(tm.split_outputs("test"))
@@ -290,8 +290,7 @@ def stage_throughput(b: Benchmark, res: Results, tm) -> None:
             with batched(loc, batch) as batchers:  # as localized(batch=...), keeping the batch sizes
                 out = timed(b.device, lambda: {"results": list(localized(loc, queries, workers, read_ahead, streams))})
             if batchers:
-                out["mean_batch"] = {k: sum(n * c for n, c in bt.sizes.items()) / max(1, sum(bt.sizes.values()))
-                                     for k, bt in zip(("network", "render"), batchers)}
+                out["mean_batch"] = {k: bt.mean_size for k, bt in zip(("network", "render"), batchers)}
             poses = [r.pose_w2c for r in out.pop("results")]
             serial = serial if serial is not None else poses
             diff = [float(np.abs(p - q).max() / max(1.0, np.abs(q).max())) for p, q in zip(poses, serial)

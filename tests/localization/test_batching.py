@@ -46,7 +46,7 @@ def test_concurrent_calls_meet_by_key_and_get_their_own_rows():
     for x, (double, total) in zip(xs, out):
         assert torch.equal(double, x * 2 + x + 1) and torch.equal(total, x.sum(1, keepdim=True))
     # The four "a" calls fill a batch (no waiting), the two "b" calls wait out the window together.
-    assert sorted(seen) == [("a", 4), ("b", 2)] and b.sizes == {2: 1, 4: 1}
+    assert sorted(seen) == [("a", 4), ("b", 2)] and b.sizes == {2: 1, 4: 1} and b.mean_size == 3
 
 
 def test_a_lone_call_runs_on_its_own_inputs_and_errors_reach_every_caller():

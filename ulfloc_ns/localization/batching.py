@@ -44,6 +44,11 @@ class Batcher:
         self._cond = threading.Condition()
         self._open: Dict[Hashable, List[_Call]] = {}
 
+    @property
+    def mean_size(self) -> float:
+        """Mean calls per batch run (0 before any)."""
+        return sum(n * c for n, c in self.sizes.items()) / max(1, sum(self.sizes.values()))
+
     def __call__(self, key: Hashable, *inputs: Tensor) -> Tuple[Tensor, ...]:
         call = _Call(inputs)
         with self._cond:
@@ -70,7 +75,7 @@ class Batcher:
             return call.result
         try:
             if len(group) == 1:
-                call.result = tuple(self.fn(key, *inputs))
+                call.result = self.fn(key, *inputs)
             else:
                 outputs = self.fn(key, *(torch.cat(parts) for parts in zip(*(c.inputs for c in group))))
                 start = 0
@@ -92,7 +97,6 @@ class _BatchedRenderer:
     size, mode and SH degree go to the rasterizer as one batch of cameras. The batch's meta is not kept."""
 
     def __init__(self, model, max_batch: int, wait_s: float):
-        self.model = model
         self.batcher = Batcher(lambda key, v, K: model.render(v, K, *key)[:2], max_batch, wait_s)
 
     def render(self, viewmats: Tensor, Ks: Tensor, width: int, height: int, render_mode: str = "RGB+ED",
@@ -110,7 +114,7 @@ def batched(localizer, max_batch: int, wait_s: float = WAIT_S) -> Iterator[List[
         yield []
         return
     extractor, refiner = localizer.extractor, localizer.refiner
-    extractor.batcher = Batcher(lambda key, x: tuple(extractor._network(x)), max_batch, wait_s)
+    extractor.batcher = Batcher(lambda key, x: extractor._network(x), max_batch, wait_s)
     batchers = [extractor.batcher]
     model = refiner.model if refiner is not None else None
     if refiner is not None:
