@@ -255,7 +255,7 @@ def stage_localize(b: Benchmark, res: Results, tm) -> None:
 def stage_throughput(b: Benchmark, res: Results, tm) -> None:
     """Queries per second of the pipelined loop (`localized`) by render-and-match rounds and workers, on
     the query split repeated to `throughput_queries`, with peak GPU memory, the GPU's busy fraction and
-    the largest pose difference from the serial loop's."""
+    the pose differences from the serial loop's. A run that fails is recorded with its error."""
     from dataclasses import replace
 
     import numpy as np
@@ -287,8 +287,17 @@ def stage_throughput(b: Benchmark, res: Results, tm) -> None:
         loc.localize(queries[0])  # warm-up
         serial = None
         for key, workers, read_ahead, streams, batch in runs:
-            with batched(loc, batch) as batchers:  # as localized(batch=...), keeping the batch sizes
-                out = timed(b.device, lambda: {"results": list(localized(loc, queries, workers, read_ahead, streams))})
+            try:
+                with batched(loc, batch) as batchers:  # as localized(batch=...), keeping the batch sizes
+                    out = timed(b.device, lambda: {"results": list(localized(loc, queries, workers, read_ahead, streams))})
+            except Exception as e:  # out of GPU memory with many workers, say: the other runs still count
+                print(f"throughput {key}: {type(e).__name__}: {e}")
+                res.put({"queries": len(queries), "error": f"{type(e).__name__}: {e}"}, "throughput", key)
+                if b.device.startswith("cuda"):
+                    torch.cuda.empty_cache()
+                if serial is None:
+                    break  # no reference for this configuration
+                continue
             if batchers:
                 out["mean_batch"] = {k: bt.mean_size for k, bt in zip(("network", "render"), batchers)}
             poses = [r.pose_w2c for r in out.pop("results")]
@@ -409,7 +418,8 @@ def markdown(res: Results, b: Benchmark) -> str:
     if "throughput" in d:
         lines += ["| configuration, workers | queries | queries/s | GPU busy | peak alloc MiB | "
                   "pose difference vs serial, median / max | mean batch (network, render) |", "|---|---|---|---|---|---|---|"]
-        lines += [f"| {k} | {v['queries']} | {v['queries_per_second']:.2f} | {_fmt(v.get('gpu_busy_fraction'), '.2f')} | "
+        lines += [f"| {k} | {v['queries']} | failed: {v['error'][:120]} | | | | |" if "error" in v else
+                  f"| {k} | {v['queries']} | {v['queries_per_second']:.2f} | {_fmt(v.get('gpu_busy_fraction'), '.2f')} | "
                   f"{_fmt(v.get('peak_allocated_mib'), '.0f')} | {_fmt(v.get('median_relative_pose_difference'), '.2g')} / "
                   f"{v['max_relative_pose_difference']:.2g} | "
                   + (" / ".join(f"{x:.1f}" for x in v["mean_batch"].values()) if "mean_batch" in v else "-") + " |"
