@@ -334,7 +334,12 @@ def stage_train_speed(b: Benchmark, res: Results) -> None:
             trainer.train()
             return {"loop_seconds": time.perf_counter() - t0, "gaussians": int(trainer.pipeline.model.num_points)}
 
-        out = timed(b.device, run)
+        try:
+            out = timed(b.device, run)
+        except Exception as e:  # one method failing still leaves the other's number
+            print(f"train_speed {method}: {type(e).__name__}: {e}")
+            res.put({"steps": b.speed_steps, "error": f"{type(e).__name__}: {e}"}, "train_speed", method)
+            continue
         out.update(steps=b.speed_steps, ms_per_iteration=1000 * out["loop_seconds"] / b.speed_steps)
         res.put(out, "train_speed", method)
 
@@ -427,7 +432,8 @@ def markdown(res: Results, b: Benchmark) -> str:
         lines.append("")
     if "train_speed" in d:
         lines += ["| method | iterations | ms/iteration | Gaussians |", "|---|---|---|---|"]
-        lines += [f"| {k} | {v['steps']} | {v['ms_per_iteration']:.1f} | {v['gaussians']:,} |"
+        lines += [f"| {k} | {v['steps']} | failed: {v['error'][:120]} | |" if "error" in v else
+                  f"| {k} | {v['steps']} | {v['ms_per_iteration']:.1f} | {v['gaussians']:,} |"
                   for k, v in d["train_speed"].items()]
         lines.append("")
     if "consistency" in d:
