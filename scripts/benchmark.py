@@ -234,22 +234,24 @@ def stage_localize(b: Benchmark, res: Results, tm) -> None:
         lm = Landmarks.load(b.out / "landmarks" / f"{lm_name}.pt")
         cfg = variant_config(name)
         features = lm.info.get("features", "xfeat")
-        if features not in extractors:
-            extractors[features] = load_extractor(features, cfg.num_keypoints, device=b.device)
-        loc = Localizer(lm, extractors[features], cfg, tm.model, tm.frame,
-                        references=References.of_map(tm, cfg.refine.references, b.device))
-        loc.localize(queries[0])  # warm-up (kernels, cuDNN autotuning) outside the timing
-        out_dir = b.out / "loc" / name
-        path = b.out / "landmarks" / f"{lm_name}.pt"
-        run_info = describe_run(asdict(cfg), Path(res.get("train", "config")), tm.checkpoint, tm.step, path, {"split": "test"})
-
-        def run() -> dict:
-            return run_queries(loc, queries, out_dir, run_info, b.thresholds, b.scene_units)
-
-        summary = timed(b.device, run)
+        described = dict(landmarks=lm_name, refine_iters=iters, lgcv=use_lgcv, align_rounds=align_rounds, reference_views=views)
+        try:
+            if features not in extractors:
+                extractors[features] = load_extractor(features, cfg.num_keypoints, device=b.device)
+            loc = Localizer(lm, extractors[features], cfg, tm.model, tm.frame,
+                            references=References.of_map(tm, cfg.refine.references, b.device))
+            loc.localize(queries[0])  # warm-up (kernels, cuDNN autotuning) outside the timing
+            out_dir = b.out / "loc" / name
+            path = b.out / "landmarks" / f"{lm_name}.pt"
+            run_info = describe_run(asdict(cfg), Path(res.get("train", "config")), tm.checkpoint, tm.step, path,
+                                    {"split": "test"})
+            summary = timed(b.device, lambda: run_queries(loc, queries, out_dir, run_info, b.thresholds, b.scene_units))
+        except Exception as e:  # a bug on one variant's path (first GPU runs): the other variants still run
+            print(f"localize {name}: {type(e).__name__}: {e}")
+            res.put({**described, "error": f"{type(e).__name__}: {e}"}, "localize", name)
+            continue
         summary["queries_per_second"] = len(queries) / summary["seconds"]
-        summary.update(landmarks=lm_name, refine_iters=iters, lgcv=use_lgcv, align_rounds=align_rounds, reference_views=views)
-        res.put(summary, "localize", name)
+        res.put({**summary, **described}, "localize", name)
 
 
 def stage_throughput(b: Benchmark, res: Results, tm) -> None:
@@ -405,6 +407,9 @@ def markdown(res: Results, b: Benchmark) -> str:
         recall_keys = recall_keys or list((s.get("final") or {}).get("recall", {}))
         label = (f"{name} ({s['landmarks']}, {s['refine_iters']} R&M, LGCV {'on' if s['lgcv'] else 'off'}, "
                  f"{s.get('align_rounds', 0)} align, {s.get('reference_views', 0)} reference views)")
+        if "error" in s:
+            rows.append([label, f"failed: {s['error'][:120]}", *["-"] * 9])
+            continue
         stage_ms = ", ".join(f"{k} {1000 * v:.0f}" for k, v in s.get("seconds_per_stage", {}).items())
         rows.append([label, f"{s['num_localized']}/{s['num_queries']}", *_accuracy_cells(s.get("coarse")),
                      *_accuracy_cells(s.get("final")), f"{s['queries_per_second']:.2f}", stage_ms or "-",
