@@ -18,7 +18,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Dict, List, Literal, Optional, Tuple, Union
+from typing import Callable, Dict, List, Literal, Optional, Tuple, TypeVar, Union
 
 import torch
 import tyro
@@ -128,6 +128,23 @@ class GpuMemory:
                 "gpu_busy_fraction": sum(self.busy) / len(self.busy) if self.busy else None}
 
 
+T = TypeVar("T")
+
+
+def attempt(res: "Results", keys: Tuple[str, ...], record: dict, fn: Callable[[], T]) -> Optional[T]:
+    """fn()'s result; or, when it raises, None, with `record` and the error put into bench.json under
+    `keys`: one failing run (out of GPU memory, a bug on a path never run on a GPU) must not cost a GPU
+    session the runs after it."""
+    try:
+        return fn()
+    except Exception as e:
+        print(f"{' '.join(keys)}: {type(e).__name__}: {e}")
+        res.put({**record, "error": f"{type(e).__name__}: {e}"}, *keys)
+        if torch.cuda.is_available():
+            torch.cuda.empty_cache()
+        return None
+
+
 def timed(device: str, fn: Callable[[], dict]) -> dict:
     with GpuMemory(device) as mem:
         t0 = time.perf_counter()
@@ -235,7 +252,8 @@ def stage_localize(b: Benchmark, res: Results, tm) -> None:
         cfg = variant_config(name)
         features = lm.info.get("features", "xfeat")
         described = dict(landmarks=lm_name, refine_iters=iters, lgcv=use_lgcv, align_rounds=align_rounds, reference_views=views)
-        try:
+
+        def run() -> dict:
             if features not in extractors:
                 extractors[features] = load_extractor(features, cfg.num_keypoints, device=b.device)
             loc = Localizer(lm, extractors[features], cfg, tm.model, tm.frame,
@@ -245,10 +263,10 @@ def stage_localize(b: Benchmark, res: Results, tm) -> None:
             path = b.out / "landmarks" / f"{lm_name}.pt"
             run_info = describe_run(asdict(cfg), Path(res.get("train", "config")), tm.checkpoint, tm.step, path,
                                     {"split": "test"})
-            summary = timed(b.device, lambda: run_queries(loc, queries, out_dir, run_info, b.thresholds, b.scene_units))
-        except Exception as e:  # a bug on one variant's path (first GPU runs): the other variants still run
-            print(f"localize {name}: {type(e).__name__}: {e}")
-            res.put({**described, "error": f"{type(e).__name__}: {e}"}, "localize", name)
+            return timed(b.device, lambda: run_queries(loc, queries, out_dir, run_info, b.thresholds, b.scene_units))
+
+        summary = attempt(res, ("localize", name), described, run)
+        if summary is None:
             continue
         summary["queries_per_second"] = len(queries) / summary["seconds"]
         res.put({**summary, **described}, "localize", name)
@@ -285,23 +303,30 @@ def stage_throughput(b: Benchmark, res: Results, tm) -> None:
             runs += [(f"{name}-workers{w}-batch{w}", w, 2, False, w) for w in b.throughput_workers if w > 1]
         if all(res.get("throughput", k) is not None for k, *_ in runs):
             continue
-        loc = Localizer.from_map(tm, b.out / "landmarks" / "kc-gwff.pt", cfg)
-        loc.localize(queries[0])  # warm-up
+
+        def make():
+            loc = Localizer.from_map(tm, b.out / "landmarks" / "kc-gwff.pt", cfg)
+            loc.localize(queries[0])  # warm-up
+            return loc
+
+        loc = attempt(res, ("throughput", runs[0][0]), {"queries": len(queries)}, make)
+        if loc is None:
+            continue
         serial = None
         for key, workers, read_ahead, streams, batch in runs:
-            try:
+
+            def run() -> dict:
                 with batched(loc, batch) as batchers:  # as localized(batch=...), keeping the batch sizes
                     out = timed(b.device, lambda: {"results": list(localized(loc, queries, workers, read_ahead, streams))})
-            except Exception as e:  # out of GPU memory with many workers, say: the other runs still count
-                print(f"throughput {key}: {type(e).__name__}: {e}")
-                res.put({"queries": len(queries), "error": f"{type(e).__name__}: {e}"}, "throughput", key)
-                if b.device.startswith("cuda"):
-                    torch.cuda.empty_cache()
+                if batchers:
+                    out["mean_batch"] = {k: bt.mean_size for k, bt in zip(("network", "render"), batchers)}
+                return out
+
+            out = attempt(res, ("throughput", key), {"queries": len(queries)}, run)
+            if out is None:
                 if serial is None:
                     break  # no reference for this configuration
                 continue
-            if batchers:
-                out["mean_batch"] = {k: bt.mean_size for k, bt in zip(("network", "render"), batchers)}
             poses = [r.pose_w2c for r in out.pop("results")]
             serial = serial if serial is not None else poses
             diff = [float(np.abs(p - q).max() / max(1.0, np.abs(q).max())) for p, q in zip(poses, serial)
@@ -336,11 +361,8 @@ def stage_train_speed(b: Benchmark, res: Results) -> None:
             trainer.train()
             return {"loop_seconds": time.perf_counter() - t0, "gaussians": int(trainer.pipeline.model.num_points)}
 
-        try:
-            out = timed(b.device, run)
-        except Exception as e:  # one method failing still leaves the other's number
-            print(f"train_speed {method}: {type(e).__name__}: {e}")
-            res.put({"steps": b.speed_steps, "error": f"{type(e).__name__}: {e}"}, "train_speed", method)
+        out = attempt(res, ("train_speed", method), {"steps": b.speed_steps}, lambda: timed(b.device, run))
+        if out is None:
             continue
         out.update(steps=b.speed_steps, ms_per_iteration=1000 * out["loop_seconds"] / b.speed_steps)
         res.put(out, "train_speed", method)
@@ -378,6 +400,11 @@ def _fmt(v, spec: str = ".2f") -> str:
     return "-" if v is None or v == float("inf") else format(v, spec)
 
 
+def _failed(entry: dict) -> str:
+    """A table cell for a run that `attempt` recorded as failed."""
+    return f"failed: {entry['error'][:120]}"
+
+
 def _accuracy_cells(s: Optional[dict]) -> List[str]:
     if not s:
         return ["-"] * 3
@@ -408,7 +435,7 @@ def markdown(res: Results, b: Benchmark) -> str:
         label = (f"{name} ({s['landmarks']}, {s['refine_iters']} R&M, LGCV {'on' if s['lgcv'] else 'off'}, "
                  f"{s.get('align_rounds', 0)} align, {s.get('reference_views', 0)} reference views)")
         if "error" in s:
-            rows.append([label, f"failed: {s['error'][:120]}", *["-"] * 9])
+            rows.append([label, _failed(s), *["-"] * 9])
             continue
         stage_ms = ", ".join(f"{k} {1000 * v:.0f}" for k, v in s.get("seconds_per_stage", {}).items())
         rows.append([label, f"{s['num_localized']}/{s['num_queries']}", *_accuracy_cells(s.get("coarse")),
@@ -428,7 +455,7 @@ def markdown(res: Results, b: Benchmark) -> str:
     if "throughput" in d:
         lines += ["| configuration, workers | queries | queries/s | GPU busy | peak alloc MiB | "
                   "pose difference vs serial, median / max | mean batch (network, render) |", "|---|---|---|---|---|---|---|"]
-        lines += [f"| {k} | {v['queries']} | failed: {v['error'][:120]} | | | | |" if "error" in v else
+        lines += [f"| {k} | {v['queries']} | {_failed(v)} | | | | |" if "error" in v else
                   f"| {k} | {v['queries']} | {v['queries_per_second']:.2f} | {_fmt(v.get('gpu_busy_fraction'), '.2f')} | "
                   f"{_fmt(v.get('peak_allocated_mib'), '.0f')} | {_fmt(v.get('median_relative_pose_difference'), '.2g')} / "
                   f"{v['max_relative_pose_difference']:.2g} | "
@@ -437,7 +464,7 @@ def markdown(res: Results, b: Benchmark) -> str:
         lines.append("")
     if "train_speed" in d:
         lines += ["| method | iterations | ms/iteration | Gaussians |", "|---|---|---|---|"]
-        lines += [f"| {k} | {v['steps']} | failed: {v['error'][:120]} | |" if "error" in v else
+        lines += [f"| {k} | {v['steps']} | {_failed(v)} | |" if "error" in v else
                   f"| {k} | {v['steps']} | {v['ms_per_iteration']:.1f} | {v['gaussians']:,} |"
                   for k, v in d["train_speed"].items()]
         lines.append("")
