@@ -4,7 +4,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from ulfloc_ns.localization.dense import dual_softmax_mnn
+from ulfloc_ns.localization.dense import BLOCK, dual_softmax_mnn
 
 
 def naive_dual_softmax_mnn(a, b, temperature, threshold, valid_b=None):
@@ -18,8 +18,9 @@ def naive_dual_softmax_mnn(a, b, temperature, threshold, valid_b=None):
     return torch.nonzero(mutual & (conf > threshold), as_tuple=True)
 
 
+@pytest.mark.parametrize("block", [BLOCK, 3 * 150 * 7])  # one block; blocks of 7 rows, the last one of 4
 @pytest.mark.parametrize("temperature", [0.1, 0.01])
-def test_dual_softmax_mnn_equals_the_confidence_matrix(temperature):
+def test_dual_softmax_mnn_equals_the_confidence_matrix(temperature, block):
     g = torch.Generator().manual_seed(0)
     base = F.normalize(torch.randn(3, 200, 32, generator=g), dim=-1)
     a = F.normalize(base + 0.4 * torch.randn(3, 200, 32, generator=g), dim=-1)
@@ -29,8 +30,8 @@ def test_dual_softmax_mnn_equals_the_confidence_matrix(temperature):
     valid = torch.rand(3, 150, generator=g) > 0.3
     for v in (None, valid):
         for threshold in (0.0, 0.2):
-            got = dual_softmax_mnn(a, b, temperature, threshold, v)
+            got = dual_softmax_mnn(a, b, temperature, threshold, v, block)
             want = naive_dual_softmax_mnn(a, b, temperature, threshold, v)
             assert len(want[0]) > (50 if threshold == 0 else 2) and all(torch.equal(x, y) for x, y in zip(got, want))
-    batch, rows, cols = dual_softmax_mnn(a, b, temperature, 0.0)
+    batch, rows, cols = dual_softmax_mnn(a, b, temperature, 0.0, block=block)
     assert rows[(batch == 0) & (cols == 7)].tolist() == [3]

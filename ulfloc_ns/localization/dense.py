@@ -14,7 +14,7 @@ render's own grid; `auto` uses `learned` where the extractor has one.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal, Tuple
+from typing import Literal, Optional, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -22,6 +22,9 @@ from torch import Tensor
 
 from ..features import Extractor
 from .lgcv import lgcv
+
+BLOCK = 1 << 21
+"""Elements of the similarity matrix that `dual_softmax_mnn` computes at a time."""
 
 
 @dataclass
@@ -57,41 +60,68 @@ class DenseMatchConfig:
     """Render pixels less opaque than this are not matched or lifted (their depth is not the surface's)."""
 
 
-def dual_softmax_mnn(a: Tensor, b: Tensor, temperature: float, threshold: float, valid_b=None) -> Tuple[Tensor, Tensor, Tensor]:
+def dual_softmax_mnn(a: Tensor, b: Tensor, temperature: float, threshold: float, valid_b: Optional[Tensor] = None,
+                     block: int = BLOCK) -> Tuple[Tensor, Tensor, Tensor]:
     """Mutual nearest neighbours under dual-softmax confidence, batched.
 
     The confidence softmax_rows(S) * softmax_cols(S) = exp(2 S - lse_row - lse_col) is never formed: its
     argmax along a row is that of S - lse_col / 2, its maximum along a column that of S - lse_row / 2,
-    and only the mutual pairs get their confidence. Full-size work goes through one reused buffer (on a
-    CPU, allocating [N,M] tensors cost as much as computing them).
+    and only the mutual pairs get their confidence. S is computed in blocks of rows, twice (once for the
+    log-sum-exps, once for the maxima), into two reused buffers of about `block` elements: memory stays
+    ~16 MB however large the grids (two [4800,4800] matrices at 640x480 were 184 MB per query in flight),
+    and on a 2-core CPU the blocks, which stay in cache, are faster than one pass over whole matrices.
 
     Args:
         a: [B,N,D], b: [B,M,D] L2-normalised features; valid_b: [B,M] bool (invalid columns never match).
+        block: elements of S per block (at least one row of every batch).
     Returns:
         batch ids, row ids, column ids of the matches (ordered by batch, then row).
     """
-    # (S - 1) / T <= 0 for unit vectors: exp cannot overflow, and underflows only below -2/T.
-    sim = torch.baddbmm(a.new_full((1, 1, 1), -1.0 / temperature), a, b.transpose(1, 2), alpha=1.0 / temperature)
-    if valid_b is not None:
-        sim.masked_fill_(~valid_b[:, None, :], float("-inf"))
-    if 2.0 / temperature < 80.0:
-        buf = torch.exp(sim)
-        lse_row, lse_col = buf.sum(2).log_(), buf.sum(1).log_()  # [B,N], [B,M]
-    else:  # so low a temperature that exp could underflow to 0 for a whole row
-        buf = torch.empty_like(sim)
-        lse_row, lse_col = torch.logsumexp(sim, 2), torch.logsumexp(sim, 1)
+    (B, N, _), M = a.shape, b.shape[1]
+    step = max(1, block // max(1, B * M))
+    bias, bt = a.new_full((1, 1, 1), -1.0 / temperature), b.transpose(1, 2)
+    invalid = None if valid_b is None else ~valid_b[:, None, :]
+    buf, tmp = a.new_empty(B, min(step, N), M), a.new_empty(B, min(step, N), M)
+    stable = 2.0 / temperature >= 80.0  # exp could underflow to 0 for a whole row
+
+    def sim(s: int) -> Tensor:  # rows s:s+step of (S - 1) / T <= 0 for unit vectors
+        out = buf[:, : min(step, N - s)]
+        torch.baddbmm(bias, a[:, s:s + step], bt, alpha=1.0 / temperature, out=out)
+        return out if invalid is None else out.masked_fill_(invalid, float("-inf"))
+
+    lse_row = a.new_empty(B, N)
+    lse_col = a.new_full((B, M), float("-inf") if stable else 0.0)
+    for s in range(0, N, step):
+        x = sim(s)
+        if stable:
+            lse_row[:, s:s + step] = torch.logsumexp(x, 2)
+            lse_col = torch.logaddexp(lse_col, torch.logsumexp(x, 1))
+        else:
+            e = torch.exp(x, out=tmp[:, : x.shape[1]])
+            lse_row[:, s:s + step] = e.sum(2).log_()
+            lse_col += e.sum(1)
+    if not stable:
+        lse_col.log_()
     lse_col.masked_fill_(torch.isneginf(lse_col), float("inf"))  # an invalid column: confidence 0
-    best_col = torch.sub(sim, 0.5 * lse_col[:, None, :], out=buf).argmax(2)  # [B,N]
-    torch.sub(sim, 0.5 * lse_row[:, :, None], out=buf)
-    mutual = torch.gather(buf, 2, best_col[..., None])[..., 0] == torch.gather(buf.amax(1), 1, best_col)
-    # Rows tied for a column's maximum (identical features): only the first, the one argmax would pick.
-    rows = torch.arange(sim.shape[1], device=sim.device).expand_as(best_col)
-    first = torch.full_like(lse_col, sim.shape[1], dtype=torch.long).scatter_reduce_(
-        1, best_col, torch.where(mutual, rows, sim.shape[1]), "amin")
+    best_col, s_best, v_best = a.new_empty(B, N, dtype=torch.long), a.new_empty(B, N), a.new_empty(B, N)
+    col_max = a.new_full((B, M), float("-inf"))
+    for s in range(0, N, step):
+        x = sim(s)
+        t = tmp[:, : x.shape[1]]
+        best = torch.sub(x, 0.5 * lse_col[:, None, :], out=t).argmax(2)
+        best_col[:, s:s + step] = best
+        s_best[:, s:s + step] = torch.gather(x, 2, best[..., None])[..., 0]
+        torch.sub(x, 0.5 * lse_row[:, s:s + step, None], out=t)
+        v_best[:, s:s + step] = torch.gather(t, 2, best[..., None])[..., 0]
+        torch.maximum(col_max, t.amax(1), out=col_max)
+    mutual = v_best == torch.gather(col_max, 1, best_col)
+    rows = torch.arange(N, device=a.device).expand_as(best_col)
+    first = torch.full_like(lse_col, N, dtype=torch.long).scatter_reduce_(
+        1, best_col, torch.where(mutual, rows, N), "amin")
     mutual &= torch.gather(first, 1, best_col) == rows
     bi, ri = torch.nonzero(mutual, as_tuple=True)
     ci = best_col[bi, ri]
-    conf = torch.exp(2 * sim[bi, ri, ci] - lse_row[bi, ri] - lse_col[bi, ci])
+    conf = torch.exp(2 * s_best[bi, ri] - lse_row[bi, ri] - lse_col[bi, ci])
     keep = conf > threshold
     return bi[keep], ri[keep], ci[keep]
 
