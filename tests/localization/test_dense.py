@@ -4,7 +4,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from ulfloc_ns.localization.dense import BLOCK, dual_softmax_mnn
+from ulfloc_ns.common.blocks import BLOCK
+from ulfloc_ns.localization.dense import dual_softmax_mnn
 
 
 def naive_dual_softmax_mnn(a, b, temperature, threshold, valid_b=None):

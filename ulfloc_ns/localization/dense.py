@@ -21,10 +21,8 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ..features import Extractor
+from ..common.blocks import BLOCK, block_rows
 from .lgcv import lgcv
-
-BLOCK = 1 << 21
-"""Elements of the similarity matrix that `dual_softmax_mnn` computes at a time."""
 
 
 @dataclass
@@ -67,9 +65,8 @@ def dual_softmax_mnn(a: Tensor, b: Tensor, temperature: float, threshold: float,
     The confidence softmax_rows(S) * softmax_cols(S) = exp(2 S - lse_row - lse_col) is never formed: its
     argmax along a row is that of S - lse_col / 2, its maximum along a column that of S - lse_row / 2,
     and only the mutual pairs get their confidence. S is computed in blocks of rows, twice (once for the
-    log-sum-exps, once for the maxima), into two reused buffers of about `block` elements: memory stays
-    ~16 MB however large the grids (two [4800,4800] matrices at 640x480 were 184 MB per query in flight),
-    and on a 2-core CPU the blocks, which stay in cache, are faster than one pass over whole matrices.
+    log-sum-exps, once for the maxima), into two reused buffers of about `block` elements: 16 MB however
+    large the grids (two whole [4800,4800] matrices at 640x480 were 184 MB), and faster on a CPU.
 
     Args:
         a: [B,N,D], b: [B,M,D] L2-normalised features; valid_b: [B,M] bool (invalid columns never match).
@@ -78,7 +75,7 @@ def dual_softmax_mnn(a: Tensor, b: Tensor, temperature: float, threshold: float,
         batch ids, row ids, column ids of the matches (ordered by batch, then row).
     """
     (B, N, _), M = a.shape, b.shape[1]
-    step = max(1, block // max(1, B * M))
+    step = block_rows(B * M, block)
     bias, bt = a.new_full((1, 1, 1), -1.0 / temperature), b.transpose(1, 2)
     invalid = None if valid_b is None else ~valid_b[:, None, :]
     buf, tmp = a.new_empty(B, min(step, N), M), a.new_empty(B, min(step, N), M)
