@@ -1,6 +1,13 @@
 """Similarity matrices in blocks of rows: matching a query never holds a whole [N,M] matrix (on a GPU,
 several queries are in flight at once; on a CPU, blocks that stay in cache are faster than whole passes)."""
 
+from __future__ import annotations
+
+from typing import Iterator, Tuple
+
+import torch
+from torch import Tensor
+
 BLOCK = 1 << 21
 """Elements of a similarity matrix computed at a time (8 MB in float32)."""
 
@@ -8,3 +15,28 @@ BLOCK = 1 << 21
 def block_rows(row_elements: int, block: int = BLOCK) -> int:
     """Rows per block when one row holds `row_elements` elements (at least one row)."""
     return max(1, block // max(1, row_elements))
+
+
+def similarity_blocks(a: Tensor, b: Tensor, block: int = BLOCK) -> Iterator[Tuple[slice, Tensor]]:
+    """(rows, a[rows] @ b.T) for consecutive blocks of a's rows, a [N,D] and b [M,D]; each block is
+    written into one reused buffer, valid until the next block is asked for."""
+    step = block_rows(len(b), block)
+    buf = a.new_empty(min(step, len(a)), len(b))
+    for s in range(0, len(a), step):
+        rows = slice(s, min(s + step, len(a)))
+        yield rows, torch.mm(a[rows], b.T, out=buf[: rows.stop - s])
+
+
+class ColumnArgmax:
+    """The largest value of each of M columns over the blocks seen and its first row, as an argmax over
+    the whole matrix would pick it."""
+
+    def __init__(self, like: Tensor, m: int) -> None:
+        self.max = like.new_full((m,), float("-inf"))
+        self.arg = torch.zeros(m, dtype=torch.long, device=like.device)
+
+    def update(self, rows: slice, sim: Tensor) -> None:
+        """Takes a block sim [R,M] of rows `rows`; strictly greater, so an earlier block keeps a tie."""
+        m, i = sim.max(dim=0)
+        better = m > self.max
+        self.max, self.arg = torch.where(better, m, self.max), torch.where(better, i + rows.start, self.arg)

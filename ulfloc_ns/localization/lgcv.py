@@ -14,6 +14,19 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ..common.blocks import BLOCK, block_rows
+
+
+def nearest_others(x: Tensor, k: int, block: int = BLOCK) -> Tensor:
+    """[M,2] points -> [M,k] indices of each one's k nearest other points, distances in blocks of rows."""
+    nbr = torch.empty(len(x), k, dtype=torch.long, device=x.device)
+    step = block_rows(len(x), block)
+    for s in range(0, len(x), step):
+        d = torch.cdist(x[s:s + step], x)
+        d[torch.arange(len(d)), torch.arange(s, s + len(d))] = float("inf")
+        nbr[s:s + step] = d.topk(k, largest=False).indices
+    return nbr
+
 
 def lgcv(x: Tensor, y: Tensor, k: int = 8, tau_a: float = 0.9659, tau_s: float = 0.1, min_support: int = 4,
          radius: float = 50.0, max_scale: float = 3.0) -> Tensor:
@@ -22,9 +35,7 @@ def lgcv(x: Tensor, y: Tensor, k: int = 8, tau_a: float = 0.9659, tau_s: float =
     k = min(k, M - 1)
     if k < 2:
         return torch.zeros(M, dtype=torch.bool, device=x.device)
-    d = torch.cdist(x, x)
-    d.fill_diagonal_(float("inf"))
-    nbr = d.topk(k, largest=False).indices  # [M,k]
+    nbr = nearest_others(x, k)  # [M,k]
     j, kk = torch.triu_indices(k, k, offset=1, device=x.device)
     a, b = nbr[:, j], nbr[:, kk]  # [M,P]
 

@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 import torch
 
+from ..common.blocks import ColumnArgmax, similarity_blocks
 from ..common.errors import UserError
 from ..common.queries import Query
 from .pnp import msac_cost, solve_pnp
@@ -77,15 +78,20 @@ def sift(image: np.ndarray, long_edge: int, n: int) -> Tuple[np.ndarray, torch.T
 
 
 def ratio_matches(a: torch.Tensor, b: torch.Tensor, ratio: float) -> Tuple[np.ndarray, np.ndarray]:
-    """Mutual nearest neighbours of unit descriptors a [N,D], b [M,D] that pass Lowe's ratio test."""
+    """Mutual nearest neighbours of unit descriptors a [N,D], b [M,D] that pass Lowe's ratio test (the
+    similarities in blocks of rows)."""
     if len(a) < 2 or len(b) < 2:
         return np.zeros(0, int), np.zeros(0, int)
-    sim = a.float() @ b.float().T
-    top = sim.topk(2, dim=1)
-    dist = torch.sqrt((2 - 2 * top.values).clamp(min=0))
+    a, b = a.float(), b.float()
+    top_sim, top = a.new_empty(len(a), 2), torch.empty(len(a), 2, dtype=torch.long, device=a.device)
+    cols = ColumnArgmax(a, len(b))
+    for rows, sim in similarity_blocks(a, b):
+        top_sim[rows], top[rows] = sim.topk(2, dim=1)
+        cols.update(rows, sim)
+    dist = torch.sqrt((2 - 2 * top_sim).clamp(min=0))
     ia = torch.nonzero(dist[:, 0] < ratio * dist[:, 1])[:, 0]
-    ib = top.indices[ia, 0]
-    mutual = sim.argmax(0)[ib] == ia
+    ib = top[ia, 0]
+    mutual = cols.arg[ib] == ia
     return ia[mutual].cpu().numpy(), ib[mutual].cpu().numpy()
 
 

@@ -1,0 +1,20 @@
+"""Similarity matrices in blocks of rows against the whole matrix."""
+
+import torch
+
+from ulfloc_ns.common.blocks import ColumnArgmax, similarity_blocks
+
+
+def test_blocks_and_column_argmax_equal_the_whole_matrix():
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.randn(100, 8, generator=g), torch.randn(40, 8, generator=g)
+    a[90] = a[5]  # rows tied for every column, in different blocks: the first one is the argmax
+    whole = a @ b.T
+    for block in (1 << 21, 40 * 7):  # one block; blocks of 7 rows (the last one of 2)
+        cols, seen = ColumnArgmax(a, 40), []
+        for rows, sim in similarity_blocks(a, b, block):
+            seen.append(sim.clone())
+            cols.update(rows, sim)
+        assert torch.allclose(torch.cat(seen), whole, atol=1e-6)
+        assert torch.equal(cols.arg, whole.argmax(0)) and torch.equal(cols.max, torch.cat(seen).amax(0))
+    assert 5 in cols.arg.tolist() and 90 not in cols.arg.tolist()
