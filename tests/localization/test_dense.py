@@ -8,12 +8,10 @@ from ulfloc_ns.common.blocks import BLOCK
 from ulfloc_ns.localization.dense import dual_softmax_mnn
 
 
-def naive_dual_softmax_mnn(a, b, temperature, threshold, valid_b=None):
+def naive_dual_softmax_mnn(a, b, temperature, threshold):
     """The confidence matrix formed whole; argmax picks the first of tied entries."""
     sim = a @ b.transpose(1, 2) / temperature
-    if valid_b is not None:
-        sim = sim.masked_fill(~valid_b[:, None, :], float("-inf"))
-    conf = torch.nan_to_num(F.softmax(sim, 1) * F.softmax(sim, 2), nan=0.0)
+    conf = F.softmax(sim, 1) * F.softmax(sim, 2)
     mutual = torch.zeros_like(conf, dtype=torch.bool).scatter_(2, conf.argmax(2, keepdim=True), True)
     mutual &= torch.zeros_like(mutual).scatter_(1, conf.argmax(1, keepdim=True), True)
     return torch.nonzero(mutual & (conf > threshold), as_tuple=True)
@@ -28,11 +26,10 @@ def test_dual_softmax_mnn_equals_the_confidence_matrix(temperature, block):
     b = F.normalize(base[:, torch.randperm(200, generator=g)[:150]] + 0.4 * torch.randn(3, 150, 32, generator=g), dim=-1)
     a[0, 10] = a[0, 20] = a[0, 3]  # rows tied for the same column: only the first is mutual
     b[0, 7] = a[0, 3]
-    valid = torch.rand(3, 150, generator=g) > 0.3
-    for v in (None, valid):
-        for threshold in (0.0, 0.2):
-            got = dual_softmax_mnn(a, b, temperature, threshold, v, block)
-            want = naive_dual_softmax_mnn(a, b, temperature, threshold, v)
-            assert len(want[0]) > (50 if threshold == 0 else 2) and all(torch.equal(x, y) for x, y in zip(got, want))
+    for threshold in (0.0, 0.2):
+        got = dual_softmax_mnn(a, b, temperature, threshold, block)
+        want = naive_dual_softmax_mnn(a, b, temperature, threshold)
+        assert len(want[0]) > (50 if threshold == 0 else 2) and all(torch.equal(x, y) for x, y in zip(got, want))
     batch, rows, cols = dual_softmax_mnn(a, b, temperature, 0.0, block=block)
     assert rows[(batch == 0) & (cols == 7)].tolist() == [3]
+    assert all(len(x) == 0 for x in dual_softmax_mnn(a, b[:, :0], temperature, 0.0))

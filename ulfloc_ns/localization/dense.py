@@ -14,7 +14,7 @@ render's own grid; `auto` uses `learned` where the extractor has one.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal, Optional, Tuple
+from typing import Literal, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -58,7 +58,7 @@ class DenseMatchConfig:
     """Render pixels less opaque than this are not matched or lifted (their depth is not the surface's)."""
 
 
-def dual_softmax_mnn(a: Tensor, b: Tensor, temperature: float, threshold: float, valid_b: Optional[Tensor] = None,
+def dual_softmax_mnn(a: Tensor, b: Tensor, temperature: float, threshold: float,
                      block: int = BLOCK) -> Tuple[Tensor, Tensor, Tensor]:
     """Mutual nearest neighbours under dual-softmax confidence, batched.
 
@@ -69,22 +69,22 @@ def dual_softmax_mnn(a: Tensor, b: Tensor, temperature: float, threshold: float,
     large the grids (two whole [4800,4800] matrices at 640x480 were 184 MB), and faster on a CPU.
 
     Args:
-        a: [B,N,D], b: [B,M,D] L2-normalised features; valid_b: [B,M] bool (invalid columns never match).
+        a: [B,N,D], b: [B,M,D] L2-normalised features.
         block: elements of S per block (at least one row of every batch).
     Returns:
         batch ids, row ids, column ids of the matches (ordered by batch, then row).
     """
     (B, N, _), M = a.shape, b.shape[1]
+    if N == 0 or M == 0:
+        empty = torch.zeros(0, dtype=torch.long, device=a.device)
+        return empty, empty, empty
     step = block_rows(B * M, block)
     bias, bt = a.new_full((1, 1, 1), -1.0 / temperature), b.transpose(1, 2)
-    invalid = None if valid_b is None else ~valid_b[:, None, :]
     buf, tmp = a.new_empty(B, min(step, N), M), a.new_empty(B, min(step, N), M)
     stable = 2.0 / temperature >= 80.0  # exp could underflow to 0 for a whole row
 
     def sim(s: int) -> Tensor:  # rows s:s+step of (S - 1) / T <= 0 for unit vectors
-        out = buf[:, : min(step, N - s)]
-        torch.baddbmm(bias, a[:, s:s + step], bt, alpha=1.0 / temperature, out=out)
-        return out if invalid is None else out.masked_fill_(invalid, float("-inf"))
+        return torch.baddbmm(bias, a[:, s:s + step], bt, alpha=1.0 / temperature, out=buf[:, : min(step, N - s)])
 
     lse_row = a.new_empty(B, N)
     lse_col = a.new_full((B, M), float("-inf") if stable else 0.0)
@@ -99,7 +99,6 @@ def dual_softmax_mnn(a: Tensor, b: Tensor, temperature: float, threshold: float,
             lse_col += e.sum(1)
     if not stable:
         lse_col.log_()
-    lse_col.masked_fill_(torch.isneginf(lse_col), float("inf"))  # an invalid column: confidence 0
     best_col, s_best, v_best = a.new_empty(B, N, dtype=torch.long), a.new_empty(B, N), a.new_empty(B, N)
     col_max = a.new_full((B, M), float("-inf"))
     for s in range(0, N, step):
@@ -138,8 +137,10 @@ def dense_matches(fq_raw: Tensor, fr_raw: Tensor, render_alpha: Tensor, cfg: Den
     H, W = render_alpha.shape
     sx, sy = W / w, H / h
     cell_alpha = F.interpolate(render_alpha[None, None], (h, w), mode="area")[0, 0].reshape(-1)
-    _, iq, ir = dual_softmax_mnn(fq.reshape(D, -1).T[None], fr.reshape(D, -1).T[None], cfg.temperature,
-                                 cfg.coarse_threshold, (cell_alpha >= cfg.min_alpha)[None])
+    covered = torch.nonzero(cell_alpha >= cfg.min_alpha)[:, 0]  # render cells that may match
+    _, iq, ir = dual_softmax_mnn(fq.reshape(D, -1).T[None], fr.reshape(D, -1).T[covered][None], cfg.temperature,
+                                 cfg.coarse_threshold)
+    ir = covered[ir]
     stats = {"coarse_matches": len(iq)}
     cell = lambda i: torch.stack([(i % w).float(), (i // w).float()], -1)  # noqa: E731
     scale = torch.tensor([sx, sy], device=fq.device)
