@@ -10,7 +10,7 @@ def test_blocks_and_column_argmax_equal_the_whole_matrix():
     a, b = torch.randn(100, 8, generator=g), torch.randn(40, 8, generator=g)
     a[90] = a[5]  # rows tied for every column, in different blocks: the first one is the argmax
     whole = a @ b.T
-    for block in (1 << 21, 40 * 7):  # one block; blocks of 7 rows (the last one of 2)
+    for block in (None, 40 * 7):  # one block; blocks of 7 rows (the last one of 2)
         cols, seen = ColumnArgmax(a, 40), []
         for rows, sim in similarity_blocks(a, b, block):
             seen.append(sim.clone())

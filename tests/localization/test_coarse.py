@@ -4,11 +4,10 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from ulfloc_ns.common.blocks import BLOCK
 from ulfloc_ns.localization.coarse import match_landmarks
 
 
-@pytest.mark.parametrize("block", [BLOCK, 300 * 9])  # one block; blocks of 9 rows, the last one of 2
+@pytest.mark.parametrize("block", [None, 300 * 9])  # one block; blocks of 9 rows, the last one of 2
 def test_match_landmarks_equals_the_whole_matrix(block):
     g = torch.Generator().manual_seed(0)
     lm = F.normalize(torch.randn(300, 16, generator=g), dim=-1)

@@ -4,7 +4,6 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from ulfloc_ns.common.blocks import BLOCK
 from ulfloc_ns.localization.dense import dual_softmax_mnn
 
 
@@ -17,7 +16,7 @@ def naive_dual_softmax_mnn(a, b, temperature, threshold):
     return torch.nonzero(mutual & (conf > threshold), as_tuple=True)
 
 
-@pytest.mark.parametrize("block", [BLOCK, 3 * 150 * 7])  # one block; blocks of 7 rows, the last one of 4
+@pytest.mark.parametrize("block", [None, 3 * 150 * 7])  # one block; blocks of 7 rows, the last one of 4
 @pytest.mark.parametrize("temperature", [0.1, 0.01])
 def test_dual_softmax_mnn_equals_the_confidence_matrix(temperature, block):
     g = torch.Generator().manual_seed(0)

@@ -38,7 +38,7 @@ def test_nearest_others_in_blocks_equal_the_whole_matrix():
     x = torch.rand(300, 2, generator=torch.Generator().manual_seed(0)) * 100
     d = torch.cdist(x, x).fill_diagonal_(float("inf"))
     want = d.topk(8, largest=False).values
-    for block in (1 << 21, 300 * 7):  # one block; blocks of 7 rows (the last one of 6)
+    for block in (None, 300 * 7):  # one block; blocks of 7 rows (the last one of 6)
         got = nearest_others(x, 8, block)
         assert torch.equal(torch.gather(d, 1, got), want) and not (got == torch.arange(300)[:, None]).any()
 

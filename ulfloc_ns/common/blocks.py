@@ -3,24 +3,30 @@ several queries are in flight at once; on a CPU, blocks that stay in cache are f
 
 from __future__ import annotations
 
-from typing import Iterator, Tuple
+from typing import Iterator, Optional, Tuple
 
 import torch
 from torch import Tensor
 
 BLOCK = 1 << 21
-"""Elements of a similarity matrix computed at a time (8 MB in float32)."""
+"""Elements of a similarity matrix computed at a time on a CPU (8 MB in float32): of 2^20 to 2^26, 2^21
+and 2^22 were the fastest for the dense and the coarse matching on a 2-core CPU."""
+BLOCK_CUDA = 1 << 23
+"""The same on a GPU (32 MB): each block costs a dozen or so kernel launches, so fewer, larger blocks."""
 
 
-def block_rows(row_elements: int, block: int = BLOCK) -> int:
-    """Rows per block when one row holds `row_elements` elements (at least one row)."""
+def block_rows(like: Tensor, row_elements: int, block: Optional[int] = None) -> int:
+    """Rows per block when one row holds `row_elements` elements (at least one row); `block` elements
+    per block, by default BLOCK_CUDA for CUDA tensors like `like` and BLOCK otherwise."""
+    if block is None:
+        block = BLOCK_CUDA if like.is_cuda else BLOCK
     return max(1, block // max(1, row_elements))
 
 
-def similarity_blocks(a: Tensor, b: Tensor, block: int = BLOCK) -> Iterator[Tuple[slice, Tensor]]:
+def similarity_blocks(a: Tensor, b: Tensor, block: Optional[int] = None) -> Iterator[Tuple[slice, Tensor]]:
     """(rows, a[rows] @ b.T) for consecutive blocks of a's rows, a [N,D] and b [M,D]; each block is
     written into one reused buffer, valid until the next block is asked for."""
-    step = block_rows(len(b), block)
+    step = block_rows(a, len(b), block)
     buf = a.new_empty(min(step, len(a)), len(b))
     for s in range(0, len(a), step):
         rows = slice(s, min(s + step, len(a)))

@@ -2,20 +2,20 @@
 
 from __future__ import annotations
 
-from typing import Tuple
+from typing import Optional, Tuple
 
 import torch
 from torch import Tensor
 
-from ..common.blocks import BLOCK, ColumnArgmax, similarity_blocks
+from ..common.blocks import ColumnArgmax, similarity_blocks
 
 
 def match_landmarks(desc_q: Tensor, desc_l: Tensor, threshold: float = 0.0, mutual: bool = False,
-                    block: int = BLOCK) -> Tuple[Tensor, Tensor]:
+                    block: Optional[int] = None) -> Tuple[Tensor, Tensor]:
     """Cosine nearest landmark of each query descriptor.
 
-    Similarities are computed in blocks of query rows of about `block` elements (the whole [2048,20000]
-    matrix would be 164 MB per query in flight).
+    Similarities are computed in blocks of query rows (`common.blocks`; the whole [2048,20000] matrix
+    would be 164 MB per query in flight).
 
     Args:
         desc_q: [N,D], desc_l: [L,D], both L2-normalised (N is a query's keypoints, a few thousand).

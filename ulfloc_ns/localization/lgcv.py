@@ -11,16 +11,18 @@ Any number of matches works (the paper's code crashes below 9).
 
 from __future__ import annotations
 
+from typing import Optional
+
 import torch
 from torch import Tensor
 
-from ..common.blocks import BLOCK, block_rows
+from ..common.blocks import block_rows
 
 
-def nearest_others(x: Tensor, k: int, block: int = BLOCK) -> Tensor:
+def nearest_others(x: Tensor, k: int, block: Optional[int] = None) -> Tensor:
     """[M,2] points -> [M,k] indices of each one's k nearest other points, distances in blocks of rows."""
     nbr = torch.empty(len(x), k, dtype=torch.long, device=x.device)
-    step = block_rows(len(x), block)
+    step = block_rows(x, len(x), block)
     for s in range(0, len(x), step):
         d = torch.cdist(x[s:s + step], x)
         d[torch.arange(len(d)), torch.arange(s, s + len(d))] = float("inf")
