@@ -80,7 +80,10 @@ class Benchmark:
     """throughput stage: also the paper's pipeline (one render-and-match round, nothing after it), the
     configuration of #15's first measurement and its 30 queries/s target."""
     speed_steps: int = 3000
-    """train-speed stage: iterations of stock splatfacto and of ulfloc, trained one after the other."""
+    """train-speed stage: iterations of each of SPEED_METHODS, trained one after the other."""
+    speed_profile_steps: int = 300
+    """train-speed stage: iterations of a second, profiled run of each method (its busiest functions go
+    into bench.json, so that one GPU run says where a difference comes from)."""
     cache_dir: Optional[Path] = None
     device: str = field(default_factory=lambda: "cuda" if torch.cuda.is_available() else "cpu")
 
@@ -338,10 +341,32 @@ def stage_throughput(b: Benchmark, res: Results, tm) -> None:
                      "median_relative_pose_difference": float(np.median(diff)) if diff else 0.0}, "throughput", key)
 
 
+# train-speed stage: stock splatfacto, ulfloc, and ulfloc with splatfacto's rasterize mode (classic):
+# if ulfloc is slower, the third says whether the antialiased mode or the rest of our model is why.
+SPEED_METHODS: Dict[str, Tuple[str, Dict[str, object]]] = {
+    "splatfacto": ("splatfacto", {}), "ulfloc": ("ulfloc", {}), "ulfloc-classic": ("ulfloc", {"rasterize_mode": "classic"})}
+
+
+def profile_summary(fn: Callable[[], object], top: int = 25) -> Dict[str, list]:
+    """fn() under cProfile: its `top` functions by own time and by cumulative time (seconds, calls). On a
+    GPU, kernel time shows up where Python waits for it (a .item(), a copy to the CPU)."""
+    import cProfile
+    import pstats
+
+    prof = cProfile.Profile()
+    prof.runcall(fn)
+    stats = pstats.Stats(prof).stats  # {(file, line, name): (primitive calls, calls, own, cumulative, callers)}
+    rows = [(f"{Path(f).name}:{line}({name})", n, own, cum) for (f, line, name), (_, n, own, cum, _) in stats.items()]
+    pick = lambda i: [{"function": r[0], "calls": r[1], "own_s": round(r[2], 4), "cumulative_s": round(r[3], 4)}  # noqa: E731
+                      for r in sorted(rows, key=lambda r: -r[i])[:top]]
+    return {"by_own_time": pick(2), "by_cumulative_time": pick(3)}
+
+
 def stage_train_speed(b: Benchmark, res: Results) -> None:
-    """Stock `splatfacto` and `ulfloc` trained for `speed_steps` on the same scene in the same process:
-    ms per iteration and Gaussians. splatfacto's LPIPS (built in its constructor, AlexNet weights from
-    the network) is replaced by a stub: it only runs in evaluation, which is off."""
+    """SPEED_METHODS trained for `speed_steps` each on the same scene in the same process: ms per
+    iteration and Gaussians; then `speed_profile_steps` of each under cProfile. splatfacto's LPIPS (built
+    in its constructor, AlexNet weights from the network) is replaced by a stub: it only runs in
+    evaluation, which is off."""
     import torchmetrics.image.lpip as lpip
     from nerfstudio.configs.method_configs import method_configs
 
@@ -349,14 +374,19 @@ def stage_train_speed(b: Benchmark, res: Results) -> None:
     from ulfloc_ns.training import make_config, setup_trainer
 
     lpip.LearnedPerceptualImagePatchSimilarity = lambda **_: _NoLPIPS()
-    for method in ("splatfacto", "ulfloc"):
+    for method, (base, model_fields) in SPEED_METHODS.items():
         if res.get("train_speed", method) is not None:
             continue
-        cfg = make_config(b.dataparser, b.out / "speed", max_steps=b.speed_steps, device=b.device,
-                          experiment_name=f"speed-{method}", base=method_configs[method] if method == "splatfacto" else None)
+
+        def config(steps: int, name: str):
+            cfg = make_config(b.dataparser, b.out / "speed", max_steps=steps, device=b.device, experiment_name=name,
+                              base=method_configs[base] if base == "splatfacto" else None)
+            for k, v in model_fields.items():
+                setattr(cfg.pipeline.model, k, v)
+            return cfg
 
         def run() -> dict:
-            trainer = setup_trainer(cfg)
+            trainer = setup_trainer(config(b.speed_steps, f"speed-{method}"))
             t0 = time.perf_counter()
             trainer.train()
             return {"loop_seconds": time.perf_counter() - t0, "gaussians": int(trainer.pipeline.model.num_points)}
@@ -365,6 +395,9 @@ def stage_train_speed(b: Benchmark, res: Results) -> None:
         if out is None:
             continue
         out.update(steps=b.speed_steps, ms_per_iteration=1000 * out["loop_seconds"] / b.speed_steps)
+        if b.speed_profile_steps > 0:
+            out["profile"] = attempt(res, ("train_speed_profile", method), {"steps": b.speed_profile_steps}, lambda: profile_summary(
+                setup_trainer(config(b.speed_profile_steps, f"speed-{method}-profile")).train))
         res.put(out, "train_speed", method)
 
 

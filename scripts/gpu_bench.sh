@@ -6,7 +6,8 @@
 #    trains fox (x2: .data/fox2) for 30k iterations (the target: <= 5 minutes) and localizes with the method (ns-localize defaults), then measures the
 #    pipelined loop's queries/s on that map (0/1/3 render-and-match rounds with the other defaults, and the
 #    paper's pipeline, each x 1/4/16 workers, with and without a CUDA stream per worker; peak memory, GPU
-#    busy fraction) and stock splatfacto's training speed beside ulfloc's (3,000 iterations each);
+#    busy fraction) and stock splatfacto's training speed beside ulfloc's and ulfloc's in splatfacto's
+#    classic rasterize mode (3,000 iterations each, then 300 of each under cProfile);
 # 2. `ns-localize demo` on the GPU (3,000 steps); 3. on fox and on the real 7-Scenes redkitchen subset
 #    (.data/redkitchen, from scripts/slim_7scenes.py): the method, the same without the reference-view
 #    refinement, the fast path (only that stage after the coarse pose) and the paper's pipeline, then the
