@@ -28,13 +28,13 @@ def match_landmarks(desc_q: Tensor, desc_l: Tensor, threshold: float = 0.0, mutu
         empty = torch.zeros(0, dtype=torch.long, device=desc_q.device)
         return empty, empty
     best_sim, best = desc_q.new_empty(N), torch.empty(N, dtype=torch.long, device=desc_q.device)
-    cols = ColumnArgmax(desc_q, L)
+    cols = ColumnArgmax(desc_q, L) if mutual else None
     for rows, sim in similarity_blocks(desc_q, desc_l, block):
         best_sim[rows], best[rows] = sim.max(dim=1)
-        if mutual:
+        if cols is not None:
             cols.update(rows, sim)
     keep = best_sim > threshold
-    if mutual:
+    if cols is not None:
         keep &= cols.arg[best] == torch.arange(N, device=best.device)
     q = torch.nonzero(keep).squeeze(-1)
     return q, best[q]
