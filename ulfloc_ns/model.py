@@ -31,6 +31,7 @@ from pytorch_msssim import SSIM
 from torch import Tensor
 
 from .render import Backend, rasterize
+from .common.blocks import knn
 from .common.errors import UserError
 from .common.geometry import opengl_c2w_to_viewmat
 
@@ -58,15 +59,6 @@ class _NoLPIPS(torch.nn.Module):
         return torch.tensor(float("nan"))
 
 
-def knn_mean_distance(x: Tensor, k: int = 3, chunk: int = 4096) -> Tensor:
-    """[N,3] points -> [N] mean distance to their k nearest other points (chunked, exact)."""
-    out = []
-    for i in range(0, len(x), chunk):
-        d = torch.cdist(x[i : i + chunk], x)
-        out.append(d.topk(k + 1, largest=False).values[:, 1:].mean(-1))
-    return torch.cat(out)
-
-
 class UlflocModel(SplatfactoModel):
     config: UlflocModelConfig
 
@@ -84,7 +76,7 @@ class UlflocModel(SplatfactoModel):
         self.gauss_params = torch.nn.ParameterDict(
             {
                 "means": torch.nn.Parameter(means),
-                "scales": torch.nn.Parameter(torch.log(knn_mean_distance(means).clamp_min(1e-7))[:, None].repeat(1, 3)),
+                "scales": torch.nn.Parameter(torch.log(knn(means, means, 3, exclude_self=True)[0].mean(-1).clamp_min(1e-7))[:, None].repeat(1, 3)),
                 "quats": torch.nn.Parameter(random_quat_tensor(n)),
                 "features_dc": torch.nn.Parameter(features_dc),
                 "features_rest": torch.nn.Parameter(torch.zeros(n, dim_sh - 1, 3)),

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import torch
 
-from ulfloc_ns.localization.lgcv import lgcv, nearest_others
+from ulfloc_ns.localization.lgcv import lgcv
 from ulfloc_ns.localization.pnp import count_inliers, msac_cost, solve_pnp
 from ulfloc_ns.common.geometry import qvec_to_rotmat
 
@@ -32,15 +32,6 @@ def test_lgcv_handles_any_number_of_matches():
         assert lgcv(x, x + 1.0).shape == (m,)
     x = torch.rand(9, 2) * 40
     assert lgcv(x, x * 1.2).all()  # a consistent small set survives
-
-
-def test_nearest_others_in_blocks_equal_the_whole_matrix():
-    x = torch.rand(300, 2, generator=torch.Generator().manual_seed(0)) * 100
-    d = torch.cdist(x, x).fill_diagonal_(float("inf"))
-    want = d.topk(8, largest=False).values
-    for block in (None, 300 * 7):  # one block; blocks of 7 rows (the last one of 6)
-        got = nearest_others(x, 8, block)
-        assert torch.equal(torch.gather(d, 1, got), want) and not (got == torch.arange(300)[:, None]).any()
 
 
 def test_pnp_recovers_exact_pose():

@@ -1,5 +1,6 @@
-"""Similarity matrices in blocks of rows: matching a query never holds a whole [N,M] matrix (on a GPU,
-several queries are in flight at once; on a CPU, blocks that stay in cache are faster than whole passes)."""
+"""Similarity and distance matrices in blocks of rows: matching a query never holds a whole [N,M] matrix
+(on a GPU, several queries are in flight at once; on a CPU, blocks that stay in cache are faster than
+whole passes)."""
 
 from __future__ import annotations
 
@@ -31,6 +32,22 @@ def similarity_blocks(a: Tensor, b: Tensor, block: Optional[int] = None) -> Iter
     for s in range(0, len(a), step):
         rows = slice(s, min(s + step, len(a)))
         yield rows, torch.mm(a[rows], b.T, out=buf[: rows.stop - s])
+
+
+def knn(points: Tensor, queries: Tensor, k: int, exclude_self: bool = False,
+        block: Optional[int] = None) -> Tuple[Tensor, Tensor]:
+    """Euclidean distances and indices [Q,k] (nearest first) of each query's k nearest points, points
+    [N,D] and queries [Q,D], the distances in blocks of query rows. With `exclude_self` the queries are
+    the points themselves and none is its own neighbour (a duplicate point still is)."""
+    dist = points.new_empty(len(queries), k)
+    idx = torch.empty(len(queries), k, dtype=torch.long, device=points.device)
+    step = block_rows(points, len(points), block)
+    for s in range(0, len(queries), step):
+        d = torch.cdist(queries[s:s + step], points)
+        if exclude_self:
+            d[torch.arange(len(d)), torch.arange(s, s + len(d))] = float("inf")
+        dist[s:s + step], idx[s:s + step] = d.topk(k, largest=False)
+    return dist, idx
 
 
 class ColumnArgmax:

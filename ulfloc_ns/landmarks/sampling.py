@@ -12,6 +12,7 @@ from typing import Iterable, Literal, Optional, Tuple
 import torch
 from torch import Tensor
 
+from ..common.blocks import knn
 from .views import View, visible
 
 SamplingMethod = Literal["kc", "random", "fps"]
@@ -68,13 +69,6 @@ def keypoint_votes(means: Tensor, views: Iterable[Tuple[View, Tensor]], tau_d: f
     return votes, seen
 
 
-def knn(points: Tensor, queries: Tensor, k: int, chunk: int = 256) -> Tensor:
-    """[Q,k] indices of each query's k nearest points (itself included when it is one of them)."""
-    k = min(k, len(points))
-    return torch.cat([torch.cdist(queries[i : i + chunk], points).topk(k, largest=False).indices
-                      for i in range(0, len(queries), chunk)])
-
-
 def consensus_select(means: Tensor, votes: Tensor, num_seeds: int = 20000, k: int = 32, min_votes: int = 1,
                      generator: Optional[torch.Generator] = None) -> Tensor:
     """Indices of the K.C. landmarks.
@@ -89,7 +83,7 @@ def consensus_select(means: Tensor, votes: Tensor, num_seeds: int = 20000, k: in
     """
     n = len(means)
     seeds = torch.randperm(n, generator=generator)[: min(num_seeds, n)].to(means.device)
-    cand = knn(means, means[seeds], k)  # [S,k]
+    cand = knn(means, means[seeds], min(k, n))[1]  # [S,k], each seed among its own candidates
     cand_votes = votes[cand]
     order = torch.argsort(cand_votes, dim=1, descending=True, stable=True)
     cand = torch.gather(cand, 1, order)

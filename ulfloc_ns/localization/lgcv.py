@@ -11,23 +11,10 @@ Any number of matches works (the paper's code crashes below 9).
 
 from __future__ import annotations
 
-from typing import Optional
-
 import torch
 from torch import Tensor
 
-from ..common.blocks import block_rows
-
-
-def nearest_others(x: Tensor, k: int, block: Optional[int] = None) -> Tensor:
-    """[M,2] points -> [M,k] indices of each one's k nearest other points, distances in blocks of rows."""
-    nbr = torch.empty(len(x), k, dtype=torch.long, device=x.device)
-    step = block_rows(x, len(x), block)
-    for s in range(0, len(x), step):
-        d = torch.cdist(x[s:s + step], x)
-        d[torch.arange(len(d)), torch.arange(s, s + len(d))] = float("inf")
-        nbr[s:s + step] = d.topk(k, largest=False).indices
-    return nbr
+from ..common.blocks import knn
 
 
 def lgcv(x: Tensor, y: Tensor, k: int = 8, tau_a: float = 0.9659, tau_s: float = 0.1, min_support: int = 4,
@@ -37,7 +24,7 @@ def lgcv(x: Tensor, y: Tensor, k: int = 8, tau_a: float = 0.9659, tau_s: float =
     k = min(k, M - 1)
     if k < 2:
         return torch.zeros(M, dtype=torch.bool, device=x.device)
-    nbr = nearest_others(x, k)  # [M,k]
+    nbr = knn(x, x, k, exclude_self=True)[1]  # [M,k]
     j, kk = torch.triu_indices(k, k, offset=1, device=x.device)
     a, b = nbr[:, j], nbr[:, kk]  # [M,P]
 
