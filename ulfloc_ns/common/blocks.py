@@ -45,7 +45,8 @@ def knn(points: Tensor, queries: Tensor, k: int, exclude_self: bool = False,
     for s in range(0, len(queries), step):
         d = torch.cdist(queries[s:s + step], points)
         if exclude_self:
-            d[torch.arange(len(d)), torch.arange(s, s + len(d))] = float("inf")
+            rows = torch.arange(len(d), device=d.device)
+            d[rows, rows + s] = float("inf")
         dist[s:s + step], idx[s:s + step] = d.topk(k, largest=False)
     return dist, idx
 
