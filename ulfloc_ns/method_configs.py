@@ -7,7 +7,6 @@ from an entry point is a circular import). The optimiser values are splatfacto's
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
 
 from nerfstudio.configs.base_config import ViewerConfig
 from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanagerConfig
@@ -44,7 +43,7 @@ class FusedAdamOptimizerConfig(AdamOptimizerConfig):
     """splatfacto's Adam through torch's fused kernel: one kernel per parameter group instead of a dozen
     elementwise passes (on a 2-core CPU, the six groups of 57k Gaussians: 21 -> 2.6 ms per step)."""
 
-    fused: Optional[bool] = True
+    fused: bool = True
 
 
 def _adam(lr: float) -> dict:

@@ -100,7 +100,7 @@ def dual_softmax_mnn(a: Tensor, b: Tensor, temperature: float, threshold: float,
             lse_col += e.sum(1)
     if not stable:
         lse_col.log_()
-    best_col, s_best, v_best = a.new_empty(B, N, dtype=torch.long), a.new_empty(B, N), a.new_empty(B, N)
+    best_col, s_best = a.new_empty(B, N, dtype=torch.long), a.new_empty(B, N)
     col_max = a.new_full((B, M), float("-inf"))
     for s in range(0, N, step):
         x = sim(s)
@@ -108,10 +108,9 @@ def dual_softmax_mnn(a: Tensor, b: Tensor, temperature: float, threshold: float,
         best = torch.sub(x, 0.5 * lse_col[:, None, :], out=t).argmax(2)
         best_col[:, s:s + step] = best
         s_best[:, s:s + step] = torch.gather(x, 2, best[..., None])[..., 0]
-        torch.sub(x, 0.5 * lse_row[:, s:s + step, None], out=t)
-        v_best[:, s:s + step] = torch.gather(t, 2, best[..., None])[..., 0]
-        torch.maximum(col_max, t.amax(1), out=col_max)
-    mutual = v_best == torch.gather(col_max, 1, best_col)
+        torch.maximum(col_max, torch.sub(x, 0.5 * lse_row[:, s:s + step, None], out=t).amax(1), out=col_max)
+    # A row's value at its best column, S - lse_row / 2, is the same rounding of the same operands as in the block.
+    mutual = s_best - 0.5 * lse_row == torch.gather(col_max, 1, best_col)
     rows = torch.arange(N, device=a.device).expand_as(best_col)
     first = torch.full_like(lse_col, N, dtype=torch.long).scatter_reduce_(
         1, best_col, torch.where(mutual, rows, N), "amin")
