@@ -15,9 +15,11 @@ pixels the solve never saw (brightness fitted on the first colour, residual on t
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Callable, List, Sequence, Tuple
+from dataclasses import dataclass, field
+from typing import Callable, List, Optional, Sequence, Tuple
 
+import cv2
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -62,8 +64,15 @@ class _Level:
     colours: Tensor  # [P,3] their rendered colours
     fit: Tensor  # [P] bool: in the solving colour of the checkerboard
     query: Tensor  # [9,h,w] query colours and their x and y gradients
-    K: Tensor  # [3,3]
+    f: Tensor  # [2] focal lengths (fx, fy) of this level's pinhole K
+    c: Tensor  # [2] principal point
+    size: Tensor  # [2] (w, h)
     scale: float  # working pixels per pixel of this level
+
+    def sample(self, uv: Tensor) -> Tensor:
+        """Bilinear read of the query's colours and gradients at continuous pixels [M,2] (centres at +0.5) -> [M,9]."""
+        grid = uv * (2 / self.size) - 1
+        return F.grid_sample(self.query[None], grid[None, None], mode="bilinear", align_corners=False)[0, :, 0].T
 
 
 def _pool(x: Tensor, times: int) -> Tensor:
@@ -103,89 +112,102 @@ def _level(rgb: Tensor, depth: Tensor, alpha: Tensor, pyramid: List[Tensor], K: 
     Kl = scale_intrinsics(K, 0.5**lvl, 0.5**lvl)
     uv1 = torch.stack([xs + 0.5, ys + 0.5, torch.ones_like(z)], -1)
     points = (uv1 @ torch.linalg.inv(Kl).T) * z[:, None]
-    return _Level(points, colours, fit, pyramid[lvl], Kl, 2.0**lvl)
+    h, w = pyramid[lvl].shape[-2:]
+    return _Level(points, colours, fit, pyramid[lvl], Kl.diagonal()[:2], Kl[:2, 2], Kl.new_tensor([w, h]), 2.0**lvl)
 
 
-def _rodrigues(w: Tensor) -> Tensor:
-    """[3] axis-angle -> [3,3] rotation."""
-    theta = torch.linalg.norm(w)
-    Wx = torch.zeros(3, 3, dtype=w.dtype, device=w.device)
-    Wx[0, 1], Wx[0, 2], Wx[1, 2] = -w[2], w[1], -w[0]
-    Wx = Wx - Wx.T
-    if theta < 1e-12:
-        return torch.eye(3, dtype=w.dtype, device=w.device) + Wx
-    return (torch.eye(3, dtype=w.dtype, device=w.device) + torch.sin(theta) / theta * Wx
-            + (1 - torch.cos(theta)) / theta**2 * Wx @ Wx)
-
-
+@dataclass(frozen=True)
 class _Params:
-    """Pose correction (R, t: render camera -> query camera) and per-channel brightness (gain, bias)."""
+    """Pose correction (R, t: render camera -> query camera) and per-channel brightness (gain, bias), kept
+    on the host in float64: each Levenberg-Marquardt step is a 12 x 12 solve, which the host does at once
+    where a GPU would take a dozen kernel launches and syncs; the device gets them as one [18] tensor."""
 
-    def __init__(self, device: torch.device):
-        self.R = torch.eye(3, device=device)
-        self.t = torch.zeros(3, device=device)
-        self.gain = torch.ones(3, device=device)
-        self.bias = torch.zeros(3, device=device)
+    R: np.ndarray = field(default_factory=lambda: np.eye(3))
+    t: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    gain: np.ndarray = field(default_factory=lambda: np.ones(3))
+    bias: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
-    def updated(self, step: Tensor) -> "_Params":
+    def updated(self, step: np.ndarray) -> "_Params":
         """Left-multiplied pose step (rotation vector, translation) and additive brightness step, [12]."""
-        out = _Params(step.device)
-        dR = _rodrigues(step[:3].double()).float()
-        out.R, out.t = dR @ self.R, dR @ self.t + step[3:6]
-        out.gain, out.bias = self.gain + step[6:9], self.bias + step[9:12]
-        return out
+        dR = cv2.Rodrigues(step[:3])[0]
+        return _Params(dR @ self.R, dR @ self.t + step[3:6], self.gain + step[6:9], self.bias + step[9:12])
+
+    def packed(self, device: torch.device) -> Tensor:
+        """[18]: R row-major, t, gain, bias (float32 on `device`)."""
+        return torch.from_numpy(np.concatenate([self.R.ravel(), self.t, self.gain, self.bias])).float().to(device)
 
 
-def _project(lv: _Level, p: _Params, sel: Tensor):
-    """Selected points moved by the pose correction: camera points [P,3] and their query pixels [P,2]."""
-    X = lv.points[sel] @ p.R.T + p.t
-    return X, (X @ lv.K.T)[:, :2] / X[:, 2:3].clamp_min(1e-9)
+def _project(points: Tensor, P: Tensor, lv: _Level, margin: float) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Points [M,3] moved by the packed correction P [18]: their normalised image coordinates [M,2] (x/z,
+    y/z) and 1/z [M], query pixels [M,2], and whether each is in front of the camera and projects at least
+    `margin` pixels inside the query [M]."""
+    X = torch.addmm(P[9:12], points, P[:9].view(3, 3).T)
+    front = X[:, 2] > 1e-6
+    inv_z = 1 / torch.where(front, X[:, 2], 1.0)
+    xn = X[:, :2] * inv_z[:, None]
+    uv = torch.addcmul(lv.c, xn, lv.f)
+    inside = front & ((uv > 0.5 + margin) & (uv < lv.size - (0.5 + margin))).all(-1)
+    return xn, inv_z, uv, inside
 
 
-def _inside(X: Tensor, uv: Tensor, h: int, w: int, margin: float) -> Tensor:
-    """[P] mask of points in front of the camera that project at least `margin` pixels inside h x w."""
-    lo = 0.5 + margin
-    return (X[:, 2] > 1e-6) & (uv[:, 0] > lo) & (uv[:, 0] < w - lo) & (uv[:, 1] > lo) & (uv[:, 1] < h - lo)
+class _Problem:
+    """The solving pixels of one level: those that start at least 2 pixels inside the query, fixed for the
+    level's solve (one that leaves the query later costs as an outlier would, so that the solve gains nothing
+    by pushing badly fitting pixels out of the image), and the robust threshold of their residuals at the start."""
 
+    def __init__(self, lv: _Level, p: _Params, cfg: AlignConfig):
+        self.lv = lv
+        P = p.packed(lv.points.device)
+        points, colours = lv.points[lv.fit], lv.colours[lv.fit]
+        inside = _project(points, P, lv, 2.0)[3]
+        self.points, self.colours = points[inside], colours[inside]  # [M,3]
+        self.n = len(self.points)
+        # Per pixel and channel: d residual / d (pose, gain, bias), then the residual. The brightness part,
+        # -colour and -1 on each channel's diagonal, is the same at every evaluation.
+        self.system = points.new_zeros(self.n, 3, 13)
+        self.system[:, :, 6:9] = -torch.diag_embed(self.colours)
+        self.system[:, :, 9:12] = -torch.eye(3, device=points.device)
+        r = self.residuals(P, _project(self.points, P, lv, 0.0)[2])[0]
+        self.k = cfg.huber * _robust_sigma(r)
 
-def _residuals(lv: _Level, p: _Params, sel: Tensor, jacobian: bool):
-    """Residuals query(warp(x)) - (gain * render(x) + bias) [M,3] of the selected pixels that land inside
-    the query, how many did not, and with `jacobian` d residual / d parameters [M,3,12] and d pixel /
-    d pose [M,2,6]."""
-    X, uv = _project(lv, p, sel)
-    inside = _inside(X, uv, *lv.query.shape[-2:], 0.0)
-    X, uv = X[inside], uv[inside]
-    q = _sample(lv.query, uv)  # [M,9]
-    c = lv.colours[sel][inside]
-    r = q[:, :3] - (p.gain * c + p.bias)
-    lost = int((~inside).sum())
-    if not jacobian:
-        return r, lost, None, None
-    fx, fy = lv.K[0, 0], lv.K[1, 1]
-    x, y, z = X.unbind(-1)
-    zero = torch.zeros_like(z)
-    duv_dX = torch.stack([torch.stack([fx / z, zero, -fx * x / z**2], -1),
-                          torch.stack([zero, fy / z, -fy * y / z**2], -1)], 1)  # [M,2,3]
-    minus_skew = torch.stack([torch.stack([zero, z, -y], -1), torch.stack([-z, zero, x], -1),
-                              torch.stack([y, -x, zero], -1)], 1)  # d(w x X)/dw = -[X]x, [M,3,3]
-    eye = torch.eye(3, device=X.device).expand(len(X), 3, 3)
-    duv = duv_dX @ torch.cat([minus_skew, eye], -1)  # [M,2,6]
-    grad = torch.stack([q[:, 3:6], q[:, 6:9]], -1)  # [M,3,2]
-    return r, lost, torch.cat([grad @ duv, -torch.diag_embed(c), -eye], -1), duv
+    def residuals(self, P: Tensor, uv: Tensor) -> Tuple[Tensor, Tensor]:
+        """query(uv) - (gain * colour + bias) [M,3] at the pixels' query positions uv [M,2], and the query
+        samples [M,9] (colours, x and y gradients)."""
+        q = self.lv.sample(uv)
+        return q[:, :3] - torch.addcmul(P[15:18], self.colours, P[12:15]), q
 
-
-def _sample(image: Tensor, uv: Tensor) -> Tensor:
-    """Bilinear read of a [C,h,w] image at continuous pixels [M,2] (centres at +0.5) -> [M,C]."""
-    h, w = image.shape[-2:]
-    grid = (uv / uv.new_tensor([w, h])) * 2 - 1
-    return F.grid_sample(image[None], grid[None, None], mode="bilinear", align_corners=False)[0, :, 0].T
+    def evaluate(self, p: _Params, previous_uv: Optional[Tensor] = None) -> Tuple[Tensor, np.ndarray, float, float]:
+        """The pixels' query positions uv [M,2] at p; the normal equations [13,13] (J^T W J, then J^T W r in
+        the last column, with IRLS Huber weights W); the robust cost (a pixel outside the query costs three
+        residuals of 2k); the mean pixel motion from `previous_uv` (working pixels; 0 without it). One copy
+        to the host for all of them."""
+        lv, k = self.lv, self.k
+        P = p.packed(self.points.device)
+        xn, inv_z, uv, inside = _project(self.points, P, lv, 0.0)
+        r, q = self.residuals(P, uv)
+        r = torch.where(inside[:, None], r, 0.0)
+        cost, w = _huber(r, k)
+        x, y = xn.unbind(-1)
+        zero, xy = torch.zeros_like(x), x * y
+        # d pixel / d (rotation vector, translation) of the left-multiplied correction, [M,2,6]
+        duv = torch.stack([-xy, 1 + x * x, -y, inv_z, zero, -x * inv_z,
+                           -1 - y * y, xy, x, zero, inv_z, -y * inv_z], -1).view(-1, 2, 6) * lv.f[:, None]
+        gx, gy = q[:, 3:6, None], q[:, 6:9, None]  # [M,3,1]: each channel's x and y gradients
+        self.system[:, :, :6] = torch.addcmul(gx * duv[:, None, 0], gy, duv[:, None, 1])  # chain rule, [M,3,6]
+        self.system[:, :, 12] = r
+        A = self.system.view(-1, 13)
+        normal = A.T @ (A * (w * inside[:, None]).reshape(-1, 1))
+        total = (cost.sum() + (~inside).sum() * 3 * 1.5 * k**2) / self.n
+        moved = (uv - previous_uv).norm(dim=-1).mean() if previous_uv is not None else total.new_zeros(())
+        host = torch.cat([normal.flatten(), total.view(1), moved.view(1)]).double().cpu().numpy()
+        return uv, host[:169].reshape(13, 13), float(host[169]), float(host[170]) * lv.scale
 
 
 def _huber(r: Tensor, k: float) -> Tuple[Tensor, Tensor]:
     """Huber cost and IRLS weights of residuals r (any shape) at threshold k."""
     a = r.abs()
-    cost = torch.where(a <= k, 0.5 * r**2, k * (a - 0.5 * k))
-    return cost, torch.where(a <= k, torch.ones_like(a), k / a.clamp_min(1e-12))
+    m = a.clamp_max(k)  # 0.5 r^2 up to k, k (|r| - k / 2) beyond
+    return m * (a - 0.5 * m), k / a.clamp_min(k)
 
 
 def _robust_sigma(r: Tensor) -> float:
@@ -194,42 +216,27 @@ def _robust_sigma(r: Tensor) -> float:
 
 
 def _solve_level(lv: _Level, p: _Params, cfg: AlignConfig) -> Tuple[_Params, dict]:
-    """Levenberg-Marquardt with Huber weights on the solving pixels of one level, from p. The pixels are
-    those that start a few pixels inside the query; one that leaves it costs as an outlier would, so
-    that the solve gains nothing by pushing badly fitting pixels out of the image."""
-    X, uv = _project(lv, p, lv.fit)
-    sel = lv.fit.clone()
-    sel[lv.fit] = _inside(X, uv, *lv.query.shape[-2:], 2.0)
-    n = int(sel.sum())
-    if n < cfg.min_pixels:
-        return p, {"pixels": n, "iterations": 0}
-    r, lost, J, duv = _residuals(lv, p, sel, True)
-    k = cfg.huber * _robust_sigma(r)
-
-    def total(r: Tensor, lost: int) -> Tensor:
-        return (_huber(r, k)[0].sum() + lost * 3 * 1.5 * k**2) / n  # a lost pixel: three residuals of 2k
-
-    cost = total(r, lost)
+    """Levenberg-Marquardt with Huber weights on the solving pixels of one level (`_Problem`), from p: one
+    device-to-host copy per iteration."""
+    problem = _Problem(lv, p, cfg)
+    if problem.n < cfg.min_pixels:
+        return p, {"pixels": problem.n, "iterations": 0}
+    uv, normal, cost, _ = problem.evaluate(p)
     lam, it = 1e-3, 0
     for it in range(1, cfg.iterations + 1):
-        wts = _huber(r, k)[1].reshape(-1, 1)
-        Jf = J.reshape(-1, 12)
-        H = (Jf.T @ (Jf * wts)).double()
-        g = (Jf.T @ (wts * r.reshape(-1, 1))).double()[:, 0]
-        step = torch.linalg.solve(H + lam * torch.diag(H.diagonal().clamp_min(1e-12)), -g).float()
+        H, g = normal[:12, :12], normal[:12, 12]
+        step = np.linalg.solve(H + lam * np.diag(np.maximum(H.diagonal(), 1e-12)), -g)
         cand = p.updated(step)
-        r2, lost2, J2, duv2 = _residuals(lv, cand, sel, True)
-        cost2 = total(r2, lost2)
+        uv2, normal2, cost2, moved = problem.evaluate(cand, uv)
         if cost2 < cost:
-            moved = float((duv @ step[:6]).norm(dim=-1).mean()) * lv.scale
-            p, r, J, duv, cost, lam = cand, r2, J2, duv2, cost2, max(lam / 10, 1e-7)
+            p, uv, normal, cost, lam = cand, uv2, normal2, cost2, max(lam / 10, 1e-7)
             if moved < cfg.converged_px / 4:
                 break
         else:
             lam *= 10
             if lam > 1e4:
                 break
-    return p, {"pixels": n, "iterations": it, "cost": float(cost)}
+    return p, {"pixels": problem.n, "iterations": it, "cost": cost}
 
 
 def _fit_brightness(q: Tensor, c: Tensor) -> Tuple[Tensor, Tensor]:
@@ -271,18 +278,21 @@ def compare(costs: Sequence[Tensor], min_pixels: int) -> List[float]:
 def solve(rgb: Tensor, depth: Tensor, alpha: Tensor, pyramid: List[Tensor], K: Tensor, cfg: AlignConfig) -> Tuple[Tensor, dict]:
     """The pose correction [4,4] (render camera -> query camera) that best warps a render into the query
     (given as its `query_pyramid`), coarse to fine; stats: per level the pixels, iterations and cost; the mean pixel motion."""
-    p, levels = _Params(rgb.device), []
+    p, levels = _Params(), []
     for lvl in reversed(range(cfg.levels)):
         lv = _level(rgb, depth, alpha, pyramid, K, lvl, cfg)
         if not levels:  # brightness starts from a least-squares fit at the coarsest level
-            q = _sample(lv.query[:3], _project(lv, p, lv.fit)[1])
-            p.gain, p.bias = _fit_brightness(q, lv.colours[lv.fit])
+            points = lv.points[lv.fit]
+            q = lv.sample(_project(points, p.packed(rgb.device), lv, 0.0)[2])[:, :3]
+            gain, bias = _fit_brightness(q, lv.colours[lv.fit])
+            p = _Params(gain=gain.double().cpu().numpy(), bias=bias.double().cpu().numpy())
         p, s = _solve_level(lv, p, cfg)
         levels.append(s)
-    step = torch.eye(4, device=rgb.device)
-    step[:3, :3], step[:3, 3] = p.R, p.t
-    everything = torch.ones_like(lv.fit)
-    moved = float((_project(lv, p, everything)[1] - _project(lv, _Params(rgb.device), everything)[1]).norm(dim=-1).mean())
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = p.R, p.t
+    step = torch.from_numpy(T).float().to(rgb.device)
+    uv = [_project(lv.points, q.packed(rgb.device), lv, 0.0)[2] for q in (p, _Params())]
+    moved = float((uv[0] - uv[1]).norm(dim=-1).mean())
     return step, {"levels": levels, "moved_px": moved, "gain": p.gain.tolist(), "bias": p.bias.tolist()}
 
 
