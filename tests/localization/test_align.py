@@ -73,3 +73,25 @@ def test_alignment_starts_from_the_earlier_pose_that_fits_best(exact):
     assert stats["start"] == 1 and stats["start_costs"][1] < stats["start_costs"][0], stats
     t, r = pose_error(view.double().numpy(), gt)
     assert t < 1e-3 and r < 0.02, (t, r, stats)
+
+
+def test_refinement_renders_each_view_once(exact, monkeypatch):
+    """Direct alignment starts from the coarse and the render-and-match poses, which render-and-match
+    rendered at the same size (640x480 queries): it takes those renders instead of making them again."""
+    g, K, W, H, queries = exact
+    image, gt = queries[0]
+    calls = []
+    render = g.render
+
+    def counted(viewmats, Ks, width, height, *args, **kwargs):
+        calls.append(viewmats.numpy().tobytes() + Ks.numpy().tobytes() + bytes([width % 256, height % 256]))
+        return render(viewmats, Ks, width, height, *args, **kwargs)
+
+    monkeypatch.setattr(g, "render", counted)
+    refiner = Refiner(g, SimilarityTransform(torch.eye(4)[:3], 1.0), load_extractor("xfeat"), RefineConfig(iters=2))
+    pixels = (image.permute(1, 2, 0) * 255).round().byte().numpy()
+    pose, stats, failure = refiner.refine(nudged(gt, np.random.default_rng(2), 2.0, 0.05), image, pixels, K.double().numpy())
+    assert failure is None
+    rounds = len(stats["render_and_match"]["rounds"]) + len(stats["align"]["rounds"])
+    assert len(calls) == len(set(calls)) == rounds + 2 - 1 - (not stats["render_and_match"]["rounds"][-1]["accepted"]), \
+        (len(calls), len(set(calls)), stats["render_and_match"]["rounds"])

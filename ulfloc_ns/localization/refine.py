@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import List, Optional, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
@@ -56,6 +56,15 @@ class RefineConfig:
     """Grey level behind the render (uncovered pixels never match: their cells are masked)."""
 
 
+Renders = Dict[bytes, Tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+"""One query's renders (RGB, depth, alpha) by viewmat, intrinsics and size (`_render_key`)."""
+
+
+def _render_key(view: torch.Tensor, K: torch.Tensor, W: int, H: int) -> bytes:
+    """The exact float32 model-frame viewmat [4,4] and K [3,3] and the size: equal keys, equal renders."""
+    return view.float().cpu().numpy().tobytes() + K.float().cpu().numpy().tobytes() + np.array([W, H]).tobytes()
+
+
 class Refiner:
     def __init__(self, model, frame: SimilarityTransform, extractor: Extractor, cfg: RefineConfig,
                  references: Optional[References] = None):
@@ -70,28 +79,41 @@ class Refiner:
         s = self.cfg.long_edge / max(W, H)
         return max(32, round(W * s / 32) * 32), max(32, round(H * s / 32) * 32)
 
-    def render(self, pose: np.ndarray, K: np.ndarray, W: int, H: int):
+    def render(self, pose: np.ndarray, K: np.ndarray, W: int, H: int, renders: Optional[Renders] = None):
         """The map seen from `pose` (dataset w2c) with pinhole K at W x H: RGB [3,H,W] on a grey
-        background, depth [H,W] (model units), alpha [H,W], and the model-frame viewmat [4,4]."""
+        background, depth [H,W] (model units), alpha [H,W], and the model-frame viewmat [4,4]. The
+        render is kept in `renders` when given."""
         view = self.frame.viewmat_to_model(torch.from_numpy(pose)).float().to(self.extractor.device)
-        return (*self.render_view(view, torch.as_tensor(K).float(), W, H), view)
+        K = torch.as_tensor(K).float()
+        if renders is None:
+            return (*self.render_view(view, K, W, H), view)
+        key = _render_key(view, K, W, H)
+        if key not in renders:
+            renders[key] = self.render_view(view, K, W, H)
+        return (*renders[key], view)
 
-    def render_view(self, view: torch.Tensor, K: torch.Tensor, W: int, H: int):
-        """`render` at a model-frame viewmat [4,4]: RGB [3,H,W], depth [H,W], alpha [H,W]."""
+    def render_view(self, view: torch.Tensor, K: torch.Tensor, W: int, H: int, renders: Optional[Renders] = None):
+        """`render` at a model-frame viewmat [4,4]: RGB [3,H,W], depth [H,W], alpha [H,W]; taken from
+        `renders` when this query's render-and-match already made it."""
+        if renders:
+            seen = renders.get(_render_key(view, K, W, H))
+            if seen is not None:
+                return seen
         with torch.no_grad():
             render, alpha, _ = self.model.render(view[None], K.to(view.device)[None], W, H, "RGB+ED")
         rgb = (render[0, ..., :3] + (1 - alpha[0]) * self.cfg.background).clamp(0, 1).permute(2, 0, 1)
         return rgb, render[0, ..., 3], alpha[0, ..., 0]
 
-    def match_once(self, pose: np.ndarray, fq: torch.Tensor, K: np.ndarray, W: int, H: int, watch: Stopwatch):
-        """One render-and-match round from `pose` (dataset w2c). Returns the new pose (None when not
-        accepted), stats and the round's correspondences: query pixels [N,2], points [N,3] (dataset frame)
-        and the RANSAC threshold in query pixels."""
+    def match_once(self, pose: np.ndarray, fq: torch.Tensor, K: np.ndarray, W: int, H: int, watch: Stopwatch,
+                   renders: Optional[Renders] = None):
+        """One render-and-match round from `pose` (dataset w2c), its render kept in `renders`. Returns the
+        new pose (None when not accepted), stats and the round's correspondences: query pixels [N,2],
+        points [N,3] (dataset frame) and the RANSAC threshold in query pixels."""
         dev = self.extractor.device
         Ww, Hw = self.working_size(W, H)
         Kw = scale_intrinsics(torch.from_numpy(K), Ww / W, Hw / H)
         with watch("render"):
-            rgb, depth, alpha, view = self.render(pose, Kw.numpy(), Ww, Hw)
+            rgb, depth, alpha, view = self.render(pose, Kw.numpy(), Ww, Hw, renders)
         with watch("extract"):
             fr = self.extractor.dense(rgb[None], raw=True)[0]
         with watch("match"):
@@ -115,9 +137,11 @@ class Refiner:
             stats["accepted"] = res.num_inliers >= self.cfg.min_inliers and stats["cost"] <= stats["previous_pose_cost"]
         return (res.w2c if stats["accepted"] else None), stats, (p2d, p3d, thr)
 
-    def render_and_match(self, pose: np.ndarray, image: torch.Tensor, K: np.ndarray, watch: Optional[Stopwatch] = None):
+    def render_and_match(self, pose: np.ndarray, image: torch.Tensor, K: np.ndarray, watch: Optional[Stopwatch] = None,
+                         renders: Optional[Renders] = None):
         """`iters` rounds from `pose` (dataset w2c) for an image [3,H,W] in [0,1] with pinhole K: the final
-        pose, each round's stats and the last round's correspondences (see `match_once`)."""
+        pose, each round's stats and the last round's correspondences (see `match_once`); the rounds'
+        renders are kept in `renders`."""
         H, W = image.shape[-2:]
         Ww, Hw = self.working_size(W, H)
         watch = watch or Stopwatch()
@@ -126,23 +150,25 @@ class Refiner:
             fq = self.extractor.dense(resized, raw=True)[0]
         rounds = []
         for _ in range(self.cfg.iters):
-            new, stats, matches = self.match_once(pose, fq, K, W, H, watch)
+            new, stats, matches = self.match_once(pose, fq, K, W, H, watch, renders)
             rounds.append(stats)
             if new is None:
                 break  # a round from the same pose would render, match and solve the same again
             pose = new
         return pose, rounds, matches
 
-    def align(self, image: torch.Tensor, K: np.ndarray, poses: List[np.ndarray]) -> Tuple[np.ndarray, dict]:
+    def align(self, image: torch.Tensor, K: np.ndarray, poses: List[np.ndarray],
+              renders: Optional[Renders] = None) -> Tuple[np.ndarray, dict]:
         """Direct alignment of an image [3,H,W] in [0,1] with pinhole K, from the best fitting of the
-        earlier stages' poses (dataset w2c); at most `align.long_edge` pixels (never enlarged)."""
+        earlier stages' poses (dataset w2c); at most `align.long_edge` pixels (never enlarged). A start
+        that render-and-match rendered at this size is not rendered again (`renders`)."""
         H, W = image.shape[-2:]
         s = min(1.0, self.cfg.align.long_edge / max(W, H))
         Wa, Ha = max(1, round(W * s)), max(1, round(H * s))
         query = image if s == 1 else F.interpolate(image[None], (Ha, Wa), mode="area")[0]
         Ka = scale_intrinsics(torch.from_numpy(K), Wa / W, Ha / H).float().to(image.device)
         views = [self.frame.viewmat_to_model(torch.from_numpy(p)).float().to(image.device) for p in poses]
-        view, stats = align(lambda v: self.render_view(v, Ka, Wa, Ha), query, Ka, views, self.cfg.align)
+        view, stats = align(lambda v: self.render_view(v, Ka, Wa, Ha, renders), query, Ka, views, self.cfg.align)
         return nearest_rotation(self.frame.viewmat_to_dataset(view.double().cpu()).numpy()), stats
 
     def refine(self, pose: np.ndarray, image: torch.Tensor, pixels: np.ndarray, K: np.ndarray,
@@ -157,11 +183,11 @@ class Refiner:
             correspondences agree with the coarse pose fewer times.
         """
         out: dict = {}
-        coarse, matches = pose, None
+        coarse, matches, renders = pose, None, {}
         watch = watch or Stopwatch()
         if self.cfg.iters > 0:
             t0 = time.perf_counter()
-            pose, rounds, matches = self.render_and_match(pose, image, K, watch)
+            pose, rounds, matches = self.render_and_match(pose, image, K, watch, renders)
             out["render_and_match"] = {"rounds": rounds, "moved": pose_error(pose, coarse),
                                        "seconds": time.perf_counter() - t0}
             if not any(r["accepted"] for r in rounds) and rounds[0]["previous_pose_inliers"] < self.cfg.min_inliers:
@@ -172,7 +198,7 @@ class Refiner:
             t0 = time.perf_counter()
             before = pose
             with watch("align"):
-                pose, stats = self.align(image, K, [coarse, pose] if self.cfg.iters > 0 else [coarse])
+                pose, stats = self.align(image, K, [coarse, pose] if self.cfg.iters > 0 else [coarse], renders)
             if matches is not None:
                 # The matches are evidence the photometric fit never saw: a pose that explains far fewer
                 # of them than the matched pose has drifted into a flaw of the map.
