@@ -51,6 +51,11 @@ class AlignConfig:
     """Fewest usable pixels at a level for a solve there."""
     converged_px: float = 0.01
     """A round whose correction moves the pixels by less than this (mean, working pixels) is the last."""
+    min_decrease: float = 3e-3
+    """A level's solve stops at a step that lowers its robust cost by less than this fraction: at the full
+    level the last iterations moved pixels by a few hundredths each for a 1e-4 change in cost. On the
+    redkitchen map with 640x480 queries, 69 -> 34 iterations per query with the same or better poses
+    (docs/benchmarks.md, session 16)."""
     min_match_support: float = 0.8
     """The aligned pose is undone when it is an inlier of fewer than this fraction of the last
     render-and-match round's correspondences that the matched pose explains (`refine.py`)."""
@@ -229,8 +234,9 @@ def _solve_level(lv: _Level, p: _Params, cfg: AlignConfig) -> Tuple[_Params, dic
         cand = p.updated(step)
         uv2, normal2, cost2, moved = problem.evaluate(cand, uv)
         if cost2 < cost:
+            small = cost - cost2 < cfg.min_decrease * cost
             p, uv, normal, cost, lam = cand, uv2, normal2, cost2, max(lam / 10, 1e-7)
-            if moved < cfg.converged_px / 4:
+            if moved < cfg.converged_px / 4 or small:
                 break
         else:
             lam *= 10
