@@ -102,9 +102,9 @@ def _usable(rgb: Tensor, depth: Tensor, alpha: Tensor, lvl: int, cfg: AlignConfi
     z = _pool((depth.nan_to_num(0.0) * alpha)[None], lvl)[0] / a.clamp_min(1e-6)
     c = _pool(rgb, lvl)
     ok = (a >= cfg.min_alpha) & (z > 0) & torch.isfinite(z)
-    ys, xs = torch.nonzero(ok, as_tuple=True)
+    ys, xs = torch.nonzero(ok, as_tuple=True)  # the one sync: indexing by ys, xs needs none
     side = max(cfg.block >> lvl, 1)
-    return xs, ys, z[ok], c[:, ok].T, ((xs // side + ys // side) % 2) == 0
+    return xs, ys, z[ys, xs], c[:, ys, xs].T, ((xs // side + ys // side) % 2) == 0
 
 
 def query_pyramid(query: Tensor, levels: int) -> List[Tensor]:
@@ -163,15 +163,14 @@ class _Problem:
     def __init__(self, lv: _Level, p: _Params, cfg: AlignConfig):
         self.lv = lv
         P = p.packed(lv.points.device)
-        points, colours = lv.points[lv.fit], lv.colours[lv.fit]
-        inside = _project(points, P, lv, 2.0)[3]
-        self.points, self.colours = points[inside], colours[inside]  # [M,3]
-        self.n = len(self.points)
+        keep = torch.nonzero(lv.fit & _project(lv.points, P, lv, 2.0)[3])[:, 0]  # the one sync of the selection
+        self.points, self.colours = lv.points[keep], lv.colours[keep]  # [M,3]
+        self.n = len(keep)
         # Per pixel and channel: d residual / d (pose, gain, bias), then the residual. The brightness part,
         # -colour and -1 on each channel's diagonal, is the same at every evaluation.
-        self.system = points.new_zeros(self.n, 3, 13)
+        self.system = lv.points.new_zeros(self.n, 3, 13)
         self.system[:, :, 6:9] = -torch.diag_embed(self.colours)
-        self.system[:, :, 9:12] = -torch.eye(3, device=points.device)
+        self.system[:, :, 9:12] = -torch.eye(3, device=lv.points.device)
         r = self.residuals(P, _project(self.points, P, lv, 0.0)[2])[0]
         self.k = cfg.huber * _robust_sigma(r)
 
