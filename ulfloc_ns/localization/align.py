@@ -163,7 +163,8 @@ class _Problem:
     def __init__(self, lv: _Level, p: _Params, cfg: AlignConfig):
         self.lv = lv
         P = p.packed(lv.points.device)
-        keep = torch.nonzero(lv.fit & _project(lv.points, P, lv, 2.0)[3])[:, 0]  # the one sync of the selection
+        _, _, uv, inside = _project(lv.points, P, lv, 2.0)
+        keep = torch.nonzero(lv.fit & inside)[:, 0]  # the one sync of the selection
         self.points, self.colours = lv.points[keep], lv.colours[keep]  # [M,3]
         self.n = len(keep)
         # Per pixel and channel: d residual / d (pose, gain, bias), then the residual. The brightness part,
@@ -171,8 +172,7 @@ class _Problem:
         self.system = lv.points.new_zeros(self.n, 3, 13)
         self.system[:, :, 6:9] = -torch.diag_embed(self.colours)
         self.system[:, :, 9:12] = -torch.eye(3, device=lv.points.device)
-        r = self.residuals(P, _project(self.points, P, lv, 0.0)[2])[0]
-        self.k = cfg.huber * _robust_sigma(r)
+        self.k = cfg.huber * _robust_sigma(self.residuals(P, uv[keep])[0])
 
     def residuals(self, P: Tensor, uv: Tensor) -> Tuple[Tensor, Tensor]:
         """query(uv) - (gain * colour + bias) [M,3] at the pixels' query positions uv [M,2], and the query
@@ -287,9 +287,9 @@ def solve(rgb: Tensor, depth: Tensor, alpha: Tensor, pyramid: List[Tensor], K: T
     for lvl in reversed(range(cfg.levels)):
         lv = _level(rgb, depth, alpha, pyramid, K, lvl, cfg)
         if not levels:  # brightness starts from a least-squares fit at the coarsest level
-            points = lv.points[lv.fit]
-            q = lv.sample(_project(points, p.packed(rgb.device), lv, 0.0)[2])[:, :3]
-            gain, bias = _fit_brightness(q, lv.colours[lv.fit])
+            fit = torch.nonzero(lv.fit)[:, 0]
+            q = lv.sample(_project(lv.points[fit], p.packed(rgb.device), lv, 0.0)[2])[:, :3]
+            gain, bias = _fit_brightness(q, lv.colours[fit])
             p = _Params(gain=gain.double().cpu().numpy(), bias=bias.double().cpu().numpy())
         p, s = _solve_level(lv, p, cfg)
         levels.append(s)
