@@ -82,27 +82,24 @@ class Refiner:
     def render(self, pose: np.ndarray, K: np.ndarray, W: int, H: int, renders: Optional[Renders] = None):
         """The map seen from `pose` (dataset w2c) with pinhole K at W x H: RGB [3,H,W] on a grey
         background, depth [H,W] (model units), alpha [H,W], and the model-frame viewmat [4,4]. The
-        render is kept in `renders` when given."""
+        render is kept in `renders` when given (and taken from there when it is already in it)."""
         view = self.frame.viewmat_to_model(torch.from_numpy(pose)).float().to(self.extractor.device)
-        K = torch.as_tensor(K).float()
-        if renders is None:
-            return (*self.render_view(view, K, W, H), view)
-        key = _render_key(view, K, W, H)
-        if key not in renders:
-            renders[key] = self.render_view(view, K, W, H)
-        return (*renders[key], view)
+        return (*self.render_view(view, torch.as_tensor(K).float(), W, H, renders, keep=True), view)
 
-    def render_view(self, view: torch.Tensor, K: torch.Tensor, W: int, H: int, renders: Optional[Renders] = None):
+    def render_view(self, view: torch.Tensor, K: torch.Tensor, W: int, H: int, renders: Optional[Renders] = None,
+                    keep: bool = False):
         """`render` at a model-frame viewmat [4,4]: RGB [3,H,W], depth [H,W], alpha [H,W]; taken from
-        `renders` when this query's render-and-match already made it."""
-        if renders:
-            seen = renders.get(_render_key(view, K, W, H))
-            if seen is not None:
-                return seen
+        `renders` when this query's render-and-match already made it, and with `keep` added there."""
+        key = None if renders is None else _render_key(view, K, W, H)
+        if key is not None and key in renders:
+            return renders[key]
         with torch.no_grad():
             render, alpha, _ = self.model.render(view[None], K.to(view.device)[None], W, H, "RGB+ED")
         rgb = (render[0, ..., :3] + (1 - alpha[0]) * self.cfg.background).clamp(0, 1).permute(2, 0, 1)
-        return rgb, render[0, ..., 3], alpha[0, ..., 0]
+        out = rgb, render[0, ..., 3], alpha[0, ..., 0]
+        if keep and key is not None:
+            renders[key] = out
+        return out
 
     def match_once(self, pose: np.ndarray, fq: torch.Tensor, K: np.ndarray, W: int, H: int, watch: Stopwatch,
                    renders: Optional[Renders] = None):
