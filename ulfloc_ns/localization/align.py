@@ -16,7 +16,7 @@ pixels the solve never saw (brightness fitted on the first colour, residual on t
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable, List, Optional, Sequence, Tuple
+from typing import Callable, List, Optional, Sequence, Tuple, Union
 
 import cv2
 import numpy as np
@@ -70,14 +70,15 @@ class _Level:
     fit: Tensor  # [P] bool: in the solving colour of the checkerboard
     query: Tensor  # [9,h,w] query colours and their x and y gradients
     f: Tensor  # [2] focal lengths (fx, fy) of this level's pinhole K
-    c: Tensor  # [2] principal point
-    size: Tensor  # [2] (w, h)
+    c: Tensor  # [2] principal point relative to the image centre
+    half: Tensor  # [2] half the size (w / 2, h / 2): pixels are measured from the centre, in [-half, half]
+    inner: Tensor  # [2] half - 0.5: |pixel| of the outermost pixel centres
     scale: float  # working pixels per pixel of this level
 
-    def sample(self, uv: Tensor) -> Tensor:
-        """Bilinear read of the query's colours and gradients at continuous pixels [M,2] (centres at +0.5) -> [M,9]."""
-        grid = uv * (2 / self.size) - 1
-        return F.grid_sample(self.query[None], grid[None, None], mode="bilinear", align_corners=False)[0, :, 0].T
+    def sample(self, d: Tensor) -> Tensor:
+        """Bilinear read of the query's colours and gradients [9,M] at continuous pixels d [M,2] from the
+        image centre."""
+        return F.grid_sample(self.query[None], (d / self.half)[None, None], mode="bilinear", align_corners=False)[0, :, 0]
 
 
 def _pool(x: Tensor, times: int) -> Tensor:
@@ -118,7 +119,8 @@ def _level(rgb: Tensor, depth: Tensor, alpha: Tensor, pyramid: List[Tensor], K: 
     uv1 = torch.stack([xs + 0.5, ys + 0.5, torch.ones_like(z)], -1)
     points = (uv1 @ torch.linalg.inv(Kl).T) * z[:, None]
     h, w = pyramid[lvl].shape[-2:]
-    return _Level(points, colours, fit, pyramid[lvl], Kl.diagonal()[:2], Kl[:2, 2], Kl.new_tensor([w, h]), 2.0**lvl)
+    half = Kl.new_tensor([w / 2, h / 2])
+    return _Level(points, colours, fit, pyramid[lvl], Kl.diagonal()[:2], Kl[:2, 2] - half, half, half - 0.5, 2.0**lvl)
 
 
 @dataclass(frozen=True)
@@ -138,21 +140,21 @@ class _Params:
         return _Params(dR @ self.R, dR @ self.t + step[3:6], self.gain + step[6:9], self.bias + step[9:12])
 
     def packed(self, device: torch.device) -> Tensor:
-        """[18]: R row-major, t, gain, bias (float32 on `device`)."""
-        return torch.from_numpy(np.concatenate([self.R.ravel(), self.t, self.gain, self.bias])).float().to(device)
+        """[18]: R row-major, t, gain, bias (float32 on `device`, one copy)."""
+        return torch.from_numpy(np.concatenate([self.R.ravel(), self.t, self.gain, self.bias]).astype(np.float32)).to(device)
 
 
-def _project(points: Tensor, P: Tensor, lv: _Level, margin: float) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Points [M,3] moved by the packed correction P [18]: their normalised image coordinates [M,2] (x/z,
-    y/z) and 1/z [M], query pixels [M,2], and whether each is in front of the camera and projects at least
-    `margin` pixels inside the query [M]."""
+def _project(points: Tensor, P: Tensor, lv: _Level, margin: float = 0.0) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Points [M,3] moved by the packed correction P [18]: the moved points X [M,3], their 1/z [M] and
+    normalised image coordinates (x/z, y/z) [M,2], query pixels from the image centre [M,2] (see
+    `_Level.sample`), and whether each is in front of the camera and projects at least `margin` pixels
+    inside the query [M]."""
     X = torch.addmm(P[9:12], points, P[:9].view(3, 3).T)
-    front = X[:, 2] > 1e-6
-    inv_z = 1 / torch.where(front, X[:, 2], 1.0)
+    inv_z = X[:, 2].clamp_min(1e-6).reciprocal()  # a point behind the camera lands far outside
     xn = X[:, :2] * inv_z[:, None]
-    uv = torch.addcmul(lv.c, xn, lv.f)
-    inside = front & ((uv > 0.5 + margin) & (uv < lv.size - (0.5 + margin))).all(-1)
-    return xn, inv_z, uv, inside
+    d = torch.addcmul(lv.c, xn, lv.f)
+    inside = (d.abs() < (lv.inner - margin if margin else lv.inner)).all(-1) & (X[:, 2] > 1e-6)
+    return X, inv_z, xn, d, inside
 
 
 class _Problem:
@@ -163,55 +165,53 @@ class _Problem:
     def __init__(self, lv: _Level, p: _Params, cfg: AlignConfig):
         self.lv = lv
         P = p.packed(lv.points.device)
-        _, _, uv, inside = _project(lv.points, P, lv, 2.0)
+        d, inside = _project(lv.points, P, lv, 2.0)[3:]
         keep = torch.nonzero(lv.fit & inside)[:, 0]  # the one sync of the selection
-        self.points, self.colours = lv.points[keep], lv.colours[keep]  # [M,3]
+        self.points, self.colours = lv.points[keep], lv.colours[keep].T.contiguous()  # [M,3], [3,M]
         self.n = len(keep)
-        # Per pixel and channel: d residual / d (pose, gain, bias), then the residual. The brightness part,
-        # -colour and -1 on each channel's diagonal, is the same at every evaluation.
-        self.system = lv.points.new_zeros(self.n, 3, 13)
-        self.system[:, :, 6:9] = -torch.diag_embed(self.colours)
-        self.system[:, :, 9:12] = -torch.eye(3, device=lv.points.device)
-        self.k = cfg.huber * _robust_sigma(self.residuals(P, uv[keep])[0])
+        # d residual / d (gain, bias) [6,3,M]: -colour and -1 on each channel's own row, the same at every
+        # evaluation.
+        eye = -torch.eye(3, device=lv.points.device)[:, :, None]
+        self.brightness = torch.cat([eye * self.colours, eye.expand(3, 3, self.n)])
+        self.k = cfg.huber * _robust_sigma(self.residuals(P, d[keep])[0])
 
-    def residuals(self, P: Tensor, uv: Tensor) -> Tuple[Tensor, Tensor]:
-        """query(uv) - (gain * colour + bias) [M,3] at the pixels' query positions uv [M,2], and the query
-        samples [M,9] (colours, x and y gradients)."""
-        q = self.lv.sample(uv)
-        return q[:, :3] - torch.addcmul(P[15:18], self.colours, P[12:15]), q
+    def residuals(self, P: Tensor, d: Tensor) -> Tuple[Tensor, Tensor]:
+        """query(d) - (gain * colour + bias) [3,M] at the pixels' query positions d [M,2] (from the image
+        centre), and the query samples [9,M] (colours, x and y gradients)."""
+        q = self.lv.sample(d)
+        return q[:3] - torch.addcmul(P[15:18, None], self.colours, P[12:15, None]), q
 
-    def evaluate(self, p: _Params, previous_uv: Optional[Tensor] = None) -> Tuple[Tensor, np.ndarray, float, float]:
-        """The pixels' query positions uv [M,2] at p; the normal equations [13,13] (J^T W J, then J^T W r in
-        the last column, with IRLS Huber weights W); the robust cost (a pixel outside the query costs three
-        residuals of 2k); the mean pixel motion from `previous_uv` (working pixels; 0 without it). One copy
-        to the host for all of them."""
+    def evaluate(self, p: _Params, previous: Optional[Tensor] = None) -> Tuple[Tensor, np.ndarray, float, float]:
+        """The pixels' query positions [M,2] (from the image centre) at p; the normal equations [13,13]
+        (J^T W J, then J^T W r in the last column, with IRLS Huber weights W); the robust cost (a pixel
+        outside the query costs three residuals of 2k); the mean pixel motion from `previous` positions
+        (working pixels; 0 without them). About 40 kernels and one copy to the host for all of them."""
         lv, k = self.lv, self.k
         P = p.packed(self.points.device)
-        xn, inv_z, uv, inside = _project(self.points, P, lv, 0.0)
-        r, q = self.residuals(P, uv)
-        r = torch.where(inside[:, None], r, 0.0)
-        cost, w = _huber(r, k)
-        x, y = xn.unbind(-1)
-        zero, xy = torch.zeros_like(x), x * y
-        # d pixel / d (rotation vector, translation) of the left-multiplied correction, [M,2,6]
-        duv = torch.stack([-xy, 1 + x * x, -y, inv_z, zero, -x * inv_z,
-                           -1 - y * y, xy, x, zero, inv_z, -y * inv_z], -1).view(-1, 2, 6) * lv.f[:, None]
-        gx, gy = q[:, 3:6, None], q[:, 6:9, None]  # [M,3,1]: each channel's x and y gradients
-        self.system[:, :, :6] = torch.addcmul(gx * duv[:, None, 0], gy, duv[:, None, 1])  # chain rule, [M,3,6]
-        self.system[:, :, 12] = r
-        A = self.system.view(-1, 13)
-        normal = A.T @ (A * (w * inside[:, None]).reshape(-1, 1))
-        total = (cost.sum() + (~inside).sum() * 3 * 1.5 * k**2) / self.n
-        moved = (uv - previous_uv).norm(dim=-1).mean() if previous_uv is not None else total.new_zeros(())
-        host = torch.cat([normal.flatten(), total.view(1), moved.view(1)]).double().cpu().numpy()
-        return uv, host[:169].reshape(13, 13), float(host[169]), float(host[170]) * lv.scale
+        X, inv_z, xn, d, inside = _project(self.points, P, lv)
+        r, q = self.residuals(P, d)
+        r = r * inside
+        cost, w = _huber(r, k, inside)
+        # Chain rule, rows [param, channel, M]: d r / d X = grad q . d pixel / d X, where d pixel / d X is
+        # f / z [1, 0, -x/z] (and likewise for y); a left-multiplied correction moves X by (omega x X + dt),
+        # so d r / d omega = X x (d r / d X) and d r / d t = d r / d X.
+        gxy = q[3:9].view(2, 3, -1) * (lv.f[:, None] * inv_z)[:, None]  # [2,3,M]
+        dX = torch.cat([gxy, -(gxy * xn.T[:, None]).sum(0, keepdim=True)])  # [3,3,M]
+        A = torch.cat([torch.linalg.cross(X.T[:, None], dX, dim=0), dX, self.brightness, r[None]]).view(13, -1)
+        normal = (A * w.view(1, -1)) @ A.T
+        moved = (d - previous).norm(dim=-1).sum() if previous is not None else cost.new_zeros(())
+        host = torch.cat([normal.view(-1), cost.sum().view(1), inside.sum().view(1), moved.view(1)]).cpu().numpy().astype(float)
+        outside = self.n - host[170]
+        total = (host[169] + outside * 3 * 1.5 * k**2) / self.n
+        return d, host[:169].reshape(13, 13), total, host[171] / self.n * lv.scale
 
 
-def _huber(r: Tensor, k: float) -> Tuple[Tensor, Tensor]:
-    """Huber cost and IRLS weights of residuals r (any shape) at threshold k."""
+def _huber(r: Tensor, k: float, scale: Union[float, Tensor] = 1.0) -> Tuple[Tensor, Tensor]:
+    """Huber cost and IRLS weights (times `scale`, e.g. a mask [M] of residuals [...,M]) of residuals r at
+    threshold k."""
     a = r.abs()
     m = a.clamp_max(k)  # 0.5 r^2 up to k, k (|r| - k / 2) beyond
-    return m * (a - 0.5 * m), k / a.clamp_min(k)
+    return m * torch.sub(a, m, alpha=0.5), (scale * k) / a.clamp_min(k)
 
 
 def _robust_sigma(r: Tensor) -> float:
@@ -225,16 +225,16 @@ def _solve_level(lv: _Level, p: _Params, cfg: AlignConfig) -> Tuple[_Params, dic
     problem = _Problem(lv, p, cfg)
     if problem.n < cfg.min_pixels:
         return p, {"pixels": problem.n, "iterations": 0}
-    uv, normal, cost, _ = problem.evaluate(p)
+    d, normal, cost, _ = problem.evaluate(p)
     lam, it = 1e-3, 0
     for it in range(1, cfg.iterations + 1):
         H, g = normal[:12, :12], normal[:12, 12]
         step = np.linalg.solve(H + lam * np.diag(np.maximum(H.diagonal(), 1e-12)), -g)
         cand = p.updated(step)
-        uv2, normal2, cost2, moved = problem.evaluate(cand, uv)
+        d2, normal2, cost2, moved = problem.evaluate(cand, d)
         if cost2 < cost:
             small = cost - cost2 < cfg.min_decrease * cost
-            p, uv, normal, cost, lam = cand, uv2, normal2, cost2, max(lam / 10, 1e-7)
+            p, d, normal, cost, lam = cand, d2, normal2, cost2, max(lam / 10, 1e-7)
             if moved < cfg.converged_px / 4 or small:
                 break
         else:
@@ -288,7 +288,7 @@ def solve(rgb: Tensor, depth: Tensor, alpha: Tensor, pyramid: List[Tensor], K: T
         lv = _level(rgb, depth, alpha, pyramid, K, lvl, cfg)
         if not levels:  # brightness starts from a least-squares fit at the coarsest level
             fit = torch.nonzero(lv.fit)[:, 0]
-            q = lv.sample(_project(lv.points[fit], p.packed(rgb.device), lv, 0.0)[2])[:, :3]
+            q = lv.sample(_project(lv.points[fit], p.packed(rgb.device), lv)[3])[:3].T
             gain, bias = _fit_brightness(q, lv.colours[fit])
             p = _Params(gain=gain.double().cpu().numpy(), bias=bias.double().cpu().numpy())
         p, s = _solve_level(lv, p, cfg)
@@ -296,8 +296,8 @@ def solve(rgb: Tensor, depth: Tensor, alpha: Tensor, pyramid: List[Tensor], K: T
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = p.R, p.t
     step = torch.from_numpy(T).float().to(rgb.device)
-    uv = [_project(lv.points, q.packed(rgb.device), lv, 0.0)[2] for q in (p, _Params())]
-    moved = float((uv[0] - uv[1]).norm(dim=-1).mean())
+    d = [_project(lv.points, q.packed(rgb.device), lv)[3] for q in (p, _Params())]
+    moved = float((d[0] - d[1]).norm(dim=-1).mean())
     return step, {"levels": levels, "moved_px": moved, "gain": p.gain.tolist(), "bias": p.bias.tolist()}
 
 
