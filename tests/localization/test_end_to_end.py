@@ -19,7 +19,7 @@ from ulfloc_ns.localization.localizer import Localizer, LocalizeConfig
 from ulfloc_ns.localization.queries import split_queries
 from ulfloc_ns.localization.refine import RefineConfig
 from ulfloc_ns.scripts.localize import Consistency, Evaluate
-from ulfloc_ns.synthetic import SyntheticConfig
+from ulfloc_ns.synthetic import SyntheticConfig, generate
 
 from ..conftest import REFINE_LONG_EDGE
 
@@ -129,6 +129,25 @@ def test_torchrun_shards_merge_to_single_process_outputs(localized, tmp_path):
         assert s2[stage]["recall"] == s1[stage]["recall"]
         for key in ("median_translation", "median_rotation"):
             assert s2[stage][key] == pytest.approx(s1[stage][key], rel=1e-4)  # from poses equal to 1e-5
+
+
+def test_another_scene_fails_without_render_and_match(localized):
+    """Without render-and-match no render checks a coarse pose: photos of another room (the generator's
+    seed 1), whose RANSAC still finds a few dozen inliers among the wrong matches, fail on the inlier
+    fraction, where the map's own queries pass."""
+    config_path, lm, _, _, _ = localized
+    cfg = LocalizeConfig(min_inliers=10, mutual=True, refine=RefineConfig(iters=0))
+    cfg.refine.align.rounds = cfg.refine.references.views = 0
+    tm = load_map(config_path, "cpu")
+    loc = Localizer.from_map(tm, lm, cfg)
+    own = [loc.localize(q) for q in split_queries(tm.split_outputs("test"))]
+    other = generate(SyntheticConfig(seed=1, num_views=8, test_every=1))
+    fx, fy, cx, cy = other.K[0, 0], other.K[1, 1], other.K[0, 2], other.K[1, 2]
+    camera = f"PINHOLE {other.width} {other.height} {fx} {fy} {cx} {cy}"
+    foreign = [loc.localize(image, camera) for image in other.images]
+    print("own:", [r.stages["coarse"] for r in own], "other room:", [(r.failure, r.stages.get("coarse")) for r in foreign])
+    assert sum(r.success for r in own) >= 7
+    assert not any(r.success for r in foreign) and all(r.failure_kind in ("support", "coarse") for r in foreign)
 
 
 def test_coarse_then_reference_view_refinement_alone(localized):

@@ -22,7 +22,8 @@ FAILURE_KINDS = {
     "input": "the image or its camera could not be used",
     "keypoints": "too few keypoints in the image",
     "coarse": "coarse PnP found too few inliers",
-    "support": "the coarse inliers are too few distinct landmarks or lie in too small a part of the image",
+    "support": "the coarse inliers are too few distinct landmarks, lie in too small a part of the image, or "
+               "(without render-and-match) are too small a fraction of the matches",
     "refinement": "a render of the map at the pose does not support it",
 }
 """What a failed query's `failure_kind` can be; summary.json counts failures by kind."""

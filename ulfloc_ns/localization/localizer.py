@@ -5,6 +5,7 @@ Per query: detect keypoints, match them to the landmarks, PnP (coarse); then ref
 evidence supports it:
 - coarse: at least `min_inliers` PnP inliers counted over distinct landmarks and distinct keypoints
   (many keypoints matched to one landmark count once), spread over at least `min_spread` of the image;
+  without render-and-match, which is the check below, also `min_inlier_ratio` of the matches;
 - refinement: a render of the map at the pose must support it: a render-and-match round finds its own
   `refine.min_inliers`, or its dense correspondences agree with the coarse pose as many times.
 Otherwise the query fails with its reason (`QueryResult.failure_kind`); it never gets a made-up pose.
@@ -50,6 +51,11 @@ class LocalizeConfig:
     """Fewest coarse PnP inliers for a pose, counted over distinct landmarks and keypoints."""
     min_spread: float = 0.02
     """Smallest fraction of the image that the convex hull of the coarse inliers must cover."""
+    min_inlier_ratio: float = 0.1
+    """Without render-and-match (`refine.iters` 0), no render checks the coarse pose, which then needs
+    this fraction of the keypoint-landmark matches as PnP inliers: photos of another scene reach 1.7 to
+    3.8 % (34 to 77 inliers of 2,048, and would pass the tests above), the test queries of our maps 22 to
+    87 % (docs/benchmarks.md, session 17)."""
     refine: RefineConfig = field(default_factory=RefineConfig)
 
 
@@ -116,6 +122,12 @@ class Localizer:
         if stats["spread"] < self.cfg.min_spread:
             return Coarse(None, stats, inl, ("support", f"coarse PnP: the inliers cover {100 * stats['spread']:.1f} % "
                                                         f"of the image < {100 * self.cfg.min_spread:g} %"))
+        if self.refiner is None or self.cfg.refine.iters == 0:
+            ratio = res.num_inliers / len(qi)
+            if ratio < self.cfg.min_inlier_ratio:
+                return Coarse(None, stats, inl, ("support", f"coarse PnP: {res.num_inliers} inliers are {100 * ratio:.1f} % "
+                                                            f"of the matches < {100 * self.cfg.min_inlier_ratio:g} % "
+                                                            "(no render-and-match to check the pose)"))
         return Coarse(res.w2c, stats, inl)
 
     @classmethod
