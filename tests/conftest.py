@@ -71,7 +71,6 @@ def localized(trained, tmp_path_factory):
     loc = Localize(config_path, out / "run", landmarks=lm, device="cpu", pictures=True)
     loc.settings.refine.iters = 2
     loc.settings.refine.long_edge = REFINE_LONG_EDGE
-    loc.settings.refine.min_inliers = 10
     loc.settings.mutual = True
     loc.settings.min_inliers = 10
     return config_path, lm, out / "run", loc.main(), loc

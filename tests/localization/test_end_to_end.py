@@ -150,6 +150,27 @@ def test_another_scene_fails_without_render_and_match(localized):
     assert not any(r.success for r in foreign) and all(r.failure_kind in ("support", "coarse") for r in foreign)
 
 
+def test_images_of_nothing_fail_with_refinement(localized):
+    """Blurred noise, with the fixture run's settings (ns-localize's refinement at 320 px): whatever the
+    coarse stage finds, no render of the map supports it. With 10 inliers enough for a render-and-match
+    round, as this fixture had, seed 1 at sigma 3 was reported (10 of 20 or 22 correspondences)."""
+    config_path, lm, run, _, loc_cmd = localized
+    tm = load_map(config_path, "cpu")
+    loc = Localizer.from_map(tm, lm, loc_cmd.settings)
+    K = split_queries(tm.split_outputs("test"))[0].K
+    camera = f"PINHOLE 160 120 {K[0, 0]} {K[1, 1]} {K[0, 2]} {K[1, 2]}"
+    results = []
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        for sigma in (1.5, 2, 3):
+            results.append(loc.localize(cv2.GaussianBlur(rng.integers(0, 255, (120, 160, 3), dtype=np.uint8), (0, 0), sigma), camera))
+    rounds = [r["stages"]["render_and_match"]["rounds"] for r in json.load(open(run / "results.json")) if r["success"]]
+    print("the map's queries, per round (correspondences, inliers, agreeing with the previous pose):",
+          [[(x["correspondences"], x["inliers"], x["previous_pose_inliers"]) for x in q] for q in rounds])
+    print("noise:", [(r.failure_kind, r.failure) for r in results])
+    assert not any(r.success for r in results)
+
+
 def test_coarse_then_reference_view_refinement_alone(localized):
     """Render-and-match and direct alignment off (the fast setting for a CPU): the reference-view
     refinement starts from the coarse pose and improves on it."""

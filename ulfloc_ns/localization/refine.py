@@ -15,6 +15,7 @@ PnP on the points those sharp images triangulate: past the map's precision.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Tuple
@@ -45,8 +46,15 @@ class RefineConfig:
     and to 0.13 deg at 640)."""
     reproj: float = 8.0
     """RANSAC threshold of render-and-match in pixels for a 640-px working long edge, scaled likewise."""
-    min_inliers: int = 15
-    """Fewest PnP inliers for a render-and-match round's pose."""
+    min_inliers: int = 30
+    """Fewest PnP inliers for a render-and-match round's pose, and fewest dense matches agreeing with the
+    coarse pose for a render to support it. Wrong poses (blurred noise, photos of another scene) reached
+    16 and 11 (the rounds' correspondences are LGCV's locally consistent clusters, which a wrong pose can
+    fit); our maps' test queries 111 to 924, and 72 to 924 agreeing with their coarse poses
+    (docs/benchmarks.md, session 17)."""
+    min_inlier_ratio: float = 0.5
+    """Smallest fraction of a round's correspondences that its pose must have as inliers: wrong poses had
+    25 to 50 %, the rounds of our maps' test queries 68 to 100 %."""
     dense: DenseMatchConfig = field(default_factory=DenseMatchConfig)
     align: AlignConfig = field(default_factory=AlignConfig)
     """Direct alignment (after the render-and-match rounds)."""
@@ -131,7 +139,8 @@ class Refiner:
         stats["accepted"] = False
         if res is not None:
             stats["pose_w2c"], stats["cost"] = res.w2c.tolist(), msac_cost(res.w2c, p2d, p3d, K, thr)
-            stats["accepted"] = res.num_inliers >= self.cfg.min_inliers and stats["cost"] <= stats["previous_pose_cost"]
+            stats["accepted"] = (res.num_inliers >= max(self.cfg.min_inliers, self.cfg.min_inlier_ratio * len(p2d))
+                                 and stats["cost"] <= stats["previous_pose_cost"])
         return (res.w2c if stats["accepted"] else None), stats, (p2d, p3d, thr)
 
     def render_and_match(self, pose: np.ndarray, image: torch.Tensor, K: np.ndarray, watch: Optional[Stopwatch] = None,
@@ -189,8 +198,10 @@ class Refiner:
                                        "seconds": time.perf_counter() - t0}
             if not any(r["accepted"] for r in rounds) and rounds[0]["previous_pose_inliers"] < self.cfg.min_inliers:
                 r = rounds[0]
+                need = max(self.cfg.min_inliers, math.ceil(self.cfg.min_inlier_ratio * r["correspondences"]))
                 return coarse, out, (f"render at the coarse pose: {r['previous_pose_inliers']} of {r['correspondences']} "
-                                     f"dense matches agree with it, PnP finds {r['inliers']} (< {self.cfg.min_inliers})")
+                                     f"dense matches agree with it (< {self.cfg.min_inliers}), PnP finds {r['inliers']} "
+                                     f"(< {need})")
         if self.cfg.align.rounds > 0:
             t0 = time.perf_counter()
             before = pose
