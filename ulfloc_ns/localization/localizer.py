@@ -6,8 +6,9 @@ evidence supports it:
 - coarse: at least `min_inliers` PnP inliers counted over distinct landmarks and distinct keypoints
   (many keypoints matched to one landmark count once), spread over at least `min_spread` of the image;
   without render-and-match, which is the check below, also `min_inlier_ratio` of the matches;
-- refinement: a render of the map at the pose must support it: a render-and-match round finds its own
-  `refine.min_inliers`, or its dense correspondences agree with the coarse pose as many times.
+- refinement: a render of the map at the pose must support it: a render-and-match round's PnP finds
+  `refine.min_inliers` inliers and `refine.min_inlier_ratio` of the round's dense correspondences, or
+  `refine.min_inliers` of them agree with the coarse pose.
 Otherwise the query fails with its reason (`QueryResult.failure_kind`); it never gets a made-up pose.
 """
 

@@ -2,8 +2,9 @@
 
 Render-and-match (the paper's dense stage): render RGB + depth at the current pose, match dense
 features of render and query (`dense.py`), lift the render's pixels with its depth, PnP again. A
-round's pose replaces the current one only when, on that round's correspondences, its robust (MSAC)
-reprojection cost is at most the current pose's. Its matches live on a 1/8 grid with learned sub-cell
+round's pose replaces the current one only when it has `min_inliers` PnP inliers and `min_inlier_ratio`
+of the round's correspondences, and on them its robust (MSAC) reprojection cost is at most the current
+pose's. Its matches live on a 1/8 grid with learned sub-cell
 offsets, which leaves errors of a few tenths of a pixel.
 
 Direct alignment (`align.py`) then starts from whichever of the coarse and render-and-match poses a
