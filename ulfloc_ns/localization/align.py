@@ -72,7 +72,7 @@ class _Level:
     f: Tensor  # [2] focal lengths (fx, fy) of this level's pinhole K
     c: Tensor  # [2] principal point relative to the image centre
     half: Tensor  # [2] half the size (w / 2, h / 2): pixels are measured from the centre, in [-half, half]
-    inner: Tensor  # [2] half - 0.5: |pixel| of the outermost pixel centres
+    inner: Tensor  # [2] half - 0.5, |pixel| of the outermost pixel centres (kept: a kernel less per evaluation)
     scale: float  # working pixels per pixel of this level
 
     def sample(self, d: Tensor) -> Tensor:
