@@ -110,6 +110,10 @@ class Refiner:
             renders[key] = out
         return out
 
+    def needed_inliers(self, correspondences: int) -> int:
+        """PnP inliers a render-and-match round's pose needs among its correspondences."""
+        return max(self.cfg.min_inliers, math.ceil(self.cfg.min_inlier_ratio * correspondences))
+
     def match_once(self, pose: np.ndarray, fq: torch.Tensor, K: np.ndarray, W: int, H: int, watch: Stopwatch,
                    renders: Optional[Renders] = None):
         """One render-and-match round from `pose` (dataset w2c), its render kept in `renders`. Returns the
@@ -140,7 +144,7 @@ class Refiner:
         stats["accepted"] = False
         if res is not None:
             stats["pose_w2c"], stats["cost"] = res.w2c.tolist(), msac_cost(res.w2c, p2d, p3d, K, thr)
-            stats["accepted"] = (res.num_inliers >= max(self.cfg.min_inliers, self.cfg.min_inlier_ratio * len(p2d))
+            stats["accepted"] = (res.num_inliers >= self.needed_inliers(len(p2d))
                                  and stats["cost"] <= stats["previous_pose_cost"])
         return (res.w2c if stats["accepted"] else None), stats, (p2d, p3d, thr)
 
@@ -199,10 +203,9 @@ class Refiner:
                                        "seconds": time.perf_counter() - t0}
             if not any(r["accepted"] for r in rounds) and rounds[0]["previous_pose_inliers"] < self.cfg.min_inliers:
                 r = rounds[0]
-                need = max(self.cfg.min_inliers, math.ceil(self.cfg.min_inlier_ratio * r["correspondences"]))
                 return coarse, out, (f"render at the coarse pose: {r['previous_pose_inliers']} of {r['correspondences']} "
                                      f"dense matches agree with it (< {self.cfg.min_inliers}), PnP finds {r['inliers']} "
-                                     f"(< {need})")
+                                     f"(< {self.needed_inliers(r['correspondences'])})")
         if self.cfg.align.rounds > 0:
             t0 = time.perf_counter()
             before = pose
