@@ -47,3 +47,29 @@ def test_a_run_without_its_training_images_localizes_without_the_last_stage(loca
     line = " ".join((synthetic_root / "sparse" / "0" / "cameras.txt").read_text().split()[1:])
     result = loc.localize(synthetic_root / "images" / "frame_0005.png", line)
     assert result.success and "align" in result.stages and "references" not in result.stages
+
+
+def test_a_stream_of_frames_gets_the_single_image_results_in_order(localized, synthetic_root):
+    """A camera's frames as arrays through the pipelined loop: each result is `localize`'s for that frame,
+    in the stream's order, named by position; a bad frame fails in its place and the stream goes on."""
+    config, lm, run, _, command = localized
+    loc = ulfloc_ns.Localizer.from_run(config, landmarks=lm, settings=command.settings, device="cpu")
+    results = {r["name"]: r for r in json.loads((run / "results.json").read_text())}
+    names = [n for n, r in results.items() if r["success"]][:3]
+    line = " ".join((synthetic_root / "sparse" / "0" / "cameras.txt").read_text().split()[1:])
+    frames = [read_image(synthetic_root / "images" / n) for n in names]
+    pulled = []
+
+    def camera_frames():
+        for i, f in enumerate(frames[:2] + [f[:60] for f in frames[:1]] + frames[2:]):
+            pulled.append(i)
+            yield f
+
+    out = list(loc.localize_stream(camera_frames(), line, workers=2, read_ahead=1))
+    assert [r.name for r in out] == ["000000", "000001", "000002", "000003"] and pulled == [0, 1, 2, 3]
+    assert not out[2].success and "the image is 160x60" in out[2].failure
+    for r, n in zip(out[:2] + out[3:], names):
+        assert r.success and np.allclose(r.pose_w2c, results[n]["pose_w2c"], rtol=1e-6, atol=1e-8), n
+
+    first = next(iter(loc.localize_stream(iter(frames), line, workers=1, read_ahead=0)))
+    assert first.success and np.allclose(first.pose_w2c, results[names[0]]["pose_w2c"], rtol=1e-6, atol=1e-8)

@@ -17,7 +17,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional, Tuple, Union
+from typing import Iterable, Iterator, Optional, Tuple, Union
 
 import cv2
 import numpy as np
@@ -35,6 +35,7 @@ from .coarse import match_landmarks
 from .pnp import solve_pnp
 from .references import References
 from .refine import RefineConfig, Refiner
+from .run import WORKERS, localized
 
 
 @dataclass
@@ -194,6 +195,19 @@ class Localizer:
         self._localize(query, out, watch)
         out.timing_s = {**watch.seconds, "total": time.perf_counter() - t0}
         return out
+
+    def localize_stream(self, images: Iterable[Union[Query, np.ndarray, str, Path]],
+                        camera: Optional[Union[Camera, str]] = None, workers: int = WORKERS, read_ahead: int = 2,
+                        streams: bool = False, batch: int = 1) -> Iterator[QueryResult]:
+        """Localizes a stream of images (a camera's frames, a list of files) in ns-localize's pipelined
+        loop (`run.localized`): each image's `localize` result, in the stream's order, while the next
+        images are read and localized. Images are as for `localize`, all with `camera`; arrays are named
+        by their position (`000000`, ...), files by their names. The stream is pulled `workers +
+        read_ahead` images ahead of the result handed out (a live camera's frames wait that long);
+        leaving the loop early finishes the images in flight and pulls no more."""
+        queries = (im if isinstance(im, Query) else self._query(im, camera, f"{i:06d}" if isinstance(im, np.ndarray) else None)
+                   for i, im in enumerate(images))
+        yield from localized(self, queries, workers, read_ahead, streams, batch)
 
     def _localize(self, query: Query, out: QueryResult, watch: Stopwatch) -> None:
         """Fills `out`, stopping at the first failure; `watch` times the steps."""

@@ -25,7 +25,7 @@ from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable, Deque, Dict, Iterator, List, Optional, Sequence
+from typing import Callable, Deque, Dict, Iterable, Iterator, List, Optional, Sequence
 
 import torch
 
@@ -140,9 +140,9 @@ def check_pipeline(streams: bool, batch: int) -> None:
         raise UserError("--streams and --batch > 1 do not combine: a batch runs on one worker's stream")
 
 
-def localized(localizer, queries: Sequence[Query], workers: int = 1, read_ahead: int = 2,
+def localized(localizer, queries: Iterable[Query], workers: int = 1, read_ahead: int = 2,
               streams: bool = False, batch: int = 1) -> Iterator[QueryResult]:
-    """The results of `queries`, in their order. A background thread reads, decodes and undistorts the
+    """The results of `queries` (a list, or a stream pulled as slots free), in their order. A background thread reads, decodes and undistorts the
     images of the next `workers + read_ahead` queries; `workers` threads localize that many queries at
     once (torch, OpenCV and poselib release the GIL, so one query's reading, SIFT and RANSAC overlap
     another's extraction and rendering). With `streams`, on a CUDA localizer (`localizer.device`), each
