@@ -154,6 +154,8 @@ class References:
             image, K = self.views[i].load()
             xy, desc = sift(image, self.cfg.long_edge, self.cfg.features)
             feats = (xy, desc.to(self.device), K)
+            if feats[1].is_cuda:  # the copy is queued on this thread's stream; other workers' streams read the cache
+                torch.cuda.current_stream(feats[1].device).synchronize()
         except UserError:
             feats = None
         with self._lock:
