@@ -131,13 +131,18 @@ def test_torchrun_shards_merge_to_single_process_outputs(localized, tmp_path):
             assert s2[stage][key] == pytest.approx(s1[stage][key], rel=1e-4)  # from poses equal to 1e-5
 
 
-def test_another_scene_fails_without_render_and_match(localized):
+@pytest.mark.parametrize("references", [False, True])
+def test_another_scene_fails_without_render_and_match(localized, references):
     """Without render-and-match no render checks a coarse pose: photos of another room (the generator's
     seed 1), whose RANSAC still finds a few dozen inliers among the wrong matches, fail on the inlier
-    fraction, where the map's own queries pass."""
+    fraction, where the map's own queries pass. With the reference views (the fast path) and an inlier
+    fraction that no query reaches, the map's queries pass on the reference views' PnP instead, and the
+    other room's photos, which the training views do not see, still fail."""
     config_path, lm, _, _, _ = localized
-    cfg = LocalizeConfig(min_inliers=10, mutual=True, refine=RefineConfig(iters=0))
-    cfg.refine.align.rounds = cfg.refine.references.views = 0
+    cfg = LocalizeConfig(min_inliers=10, mutual=True, refine=RefineConfig(iters=0), min_inlier_ratio=1.0 if references else 0.1)
+    cfg.refine.align.rounds = 0
+    if not references:
+        cfg.refine.references.views = 0
     tm = load_map(config_path, "cpu")
     loc = Localizer.from_map(tm, lm, cfg)
     own = [loc.localize(q) for q in split_queries(tm.split_outputs("test"))]
@@ -145,9 +150,11 @@ def test_another_scene_fails_without_render_and_match(localized):
     fx, fy, cx, cy = other.K[0, 0], other.K[1, 1], other.K[0, 2], other.K[1, 2]
     camera = f"PINHOLE {other.width} {other.height} {fx} {fy} {cx} {cy}"
     foreign = [loc.localize(image, camera) for image in other.images]
-    print("own:", [r.stages["coarse"] for r in own], "other room:", [(r.failure, r.stages.get("coarse")) for r in foreign])
+    print("own:", [r.stages for r in own], "other room:", [(r.failure, r.stages) for r in foreign])
     assert sum(r.success for r in own) >= 7
     assert not any(r.success for r in foreign) and all(r.failure_kind in ("support", "coarse") for r in foreign)
+    if references:
+        assert any("the reference views' PnP finds" in r.failure for r in foreign)
 
 
 def test_images_of_nothing_fail_with_refinement(localized):

@@ -5,7 +5,8 @@ Per query: detect keypoints, match them to the landmarks, PnP (coarse); then ref
 evidence supports it:
 - coarse: at least `min_inliers` PnP inliers counted over distinct landmarks and distinct keypoints
   (many keypoints matched to one landmark count once), spread over at least `min_spread` of the image;
-  without render-and-match, which is the check below, also `min_inlier_ratio` of the matches;
+  without render-and-match, which is the check below, also `min_inlier_ratio` of the matches as
+  inliers, or the reference views' PnP (`references.py`) `refine.references.min_inliers` inliers;
 - refinement: a render of the map at the pose must support it: a render-and-match round's PnP finds
   `refine.min_inliers` inliers and `refine.min_inlier_ratio` of the round's dense correspondences, or
   `refine.min_inliers` of them agree with the coarse pose.
@@ -55,9 +56,11 @@ class LocalizeConfig:
     """Smallest fraction of the image that the convex hull of the coarse inliers must cover."""
     min_inlier_ratio: float = 0.1
     """Without render-and-match (`refine.iters` 0), no render checks the coarse pose, which then needs
-    this fraction of the keypoint-landmark matches as PnP inliers: photos of another scene reach 1.7 to
-    3.8 % (34 to 77 inliers of 2,048, and would pass the tests above), the test queries of our maps 22 to
-    87 % (docs/benchmarks.md, session 17)."""
+    this fraction of the keypoint-landmark matches as PnP inliers, or the reference views' PnP on points
+    triangulated in the training images `refine.references.min_inliers` inliers. Photos of another scene
+    reach 1.7 to 8.5 % (34 to 175 inliers of 2,048, and pass the tests above) and at most 8 triangulated
+    points (0 to 4 inliers); the test queries of our maps 10.4 to 87 %, and 17 to 510 inliers of the
+    reference views' PnP (docs/benchmarks.md, sessions 17 and 18)."""
     refine: RefineConfig = field(default_factory=RefineConfig)
 
 
@@ -124,13 +127,22 @@ class Localizer:
         if stats["spread"] < self.cfg.min_spread:
             return Coarse(None, stats, inl, ("support", f"coarse PnP: the inliers cover {100 * stats['spread']:.1f} % "
                                                         f"of the image < {100 * self.cfg.min_spread:g} %"))
-        if self.refiner is None or self.cfg.refine.iters == 0:
-            ratio = res.num_inliers / len(qi)
-            if ratio < self.cfg.min_inlier_ratio:
-                return Coarse(None, stats, inl, ("support", f"coarse PnP: {res.num_inliers} inliers are {100 * ratio:.1f} % "
-                                                            f"of the matches < {100 * self.cfg.min_inlier_ratio:g} % "
-                                                            "(no render-and-match to check the pose)"))
+        stats["inlier_ratio"] = res.num_inliers / len(qi)
         return Coarse(res.w2c, stats, inl)
+
+    def unchecked(self, coarse: dict, stages: dict) -> Optional[str]:
+        """Why a pose that no render checked (no render-and-match) lacks support, None when it has it:
+        the coarse PnP's inliers are `min_inlier_ratio` of the matches, or the reference views' PnP on
+        points triangulated in the training images finds `refine.references.min_inliers` inliers.
+        `coarse` and `stages` are the query's stats (`QueryResult.stages`' coarse entry and the rest)."""
+        if self.refiner is not None and self.cfg.refine.iters > 0 or coarse["inlier_ratio"] >= self.cfg.min_inlier_ratio:
+            return None
+        why = (f"coarse PnP: {coarse['inliers']} inliers are {100 * coarse['inlier_ratio']:.1f} % of the matches "
+               f"< {100 * self.cfg.min_inlier_ratio:g} %, and no render-and-match checks the pose")
+        if "references" not in stages:
+            return why
+        found, needed = stages["references"].get("inliers", 0), self.cfg.refine.references.min_inliers
+        return None if found >= needed else f"{why}; the reference views' PnP finds {found} inliers (< {needed})"
 
     @classmethod
     def from_run(cls, config: Union[str, Path], landmarks: Optional[Union[str, Path]] = None,
@@ -231,6 +243,10 @@ class Localizer:
             if failure is not None:
                 out.failure_kind, out.failure = "refinement", failure
                 return
+        failure = self.unchecked(coarse.stats, out.stages)
+        if failure is not None:
+            out.failure_kind, out.failure = "support", failure
+            return
         out.success, out.pose_w2c = True, pose
         if self.pictures is not None:
             with watch("pictures"):
