@@ -58,7 +58,7 @@ class LocalizeConfig:
     """Without render-and-match (`refine.iters` 0), no render checks the coarse pose, which then needs
     this fraction of the keypoint-landmark matches as PnP inliers, or the reference views' PnP on points
     triangulated in the training images `refine.references.min_inliers` inliers. Photos of another scene
-    reach 1.7 to 8.5 % (34 to 175 inliers of 2,048, and pass the tests above) and at most 8 triangulated
+    reach 1.7 to 8.5 % (34 to 175 inliers of 2,048, and pass the tests above) and at most 22 triangulated
     points (0 to 4 inliers); the test queries of our maps 10.4 to 87 %, and 17 to 510 inliers of the
     reference views' PnP (docs/benchmarks.md, sessions 17 and 18)."""
     refine: RefineConfig = field(default_factory=RefineConfig)
