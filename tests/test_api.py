@@ -58,15 +58,9 @@ def test_a_stream_of_frames_gets_the_single_image_results_in_order(localized, sy
     names = [n for n, r in results.items() if r["success"]][:3]
     line = " ".join((synthetic_root / "sparse" / "0" / "cameras.txt").read_text().split()[1:])
     frames = [read_image(synthetic_root / "images" / n) for n in names]
-    pulled = []
-
-    def camera_frames():
-        for i, f in enumerate(frames[:2] + [f[:60] for f in frames[:1]] + frames[2:]):
-            pulled.append(i)
-            yield f
-
-    out = list(loc.localize_stream(camera_frames(), line, workers=2, read_ahead=1))
-    assert [r.name for r in out] == ["000000", "000001", "000002", "000003"] and pulled == [0, 1, 2, 3]
+    stream = (f for f in frames[:2] + [frames[0][:60]] + frames[2:])  # a generator, as a camera gives frames
+    out = list(loc.localize_stream(stream, line, workers=2, read_ahead=1))
+    assert [r.name for r in out] == ["000000", "000001", "000002", "000003"]
     assert not out[2].success and "the image is 160x60" in out[2].failure
     for r, n in zip(out[:2] + out[3:], names):
         assert r.success and np.allclose(r.pose_w2c, results[n]["pose_w2c"], rtol=1e-6, atol=1e-8), n

@@ -139,7 +139,8 @@ def test_another_scene_fails_without_render_and_match(localized, references):
     fraction that no query reaches, the map's queries pass on the reference views' PnP instead, and the
     other room's photos, which the training views do not see, still fail."""
     config_path, lm, _, _, _ = localized
-    cfg = LocalizeConfig(min_inliers=10, mutual=True, refine=RefineConfig(iters=0), min_inlier_ratio=1.0 if references else 0.1)
+    cfg = LocalizeConfig(min_inliers=10, mutual=True, refine=RefineConfig(iters=0),
+                         min_inlier_ratio=1.0 if references else 0.1)
     cfg.refine.align.rounds = 0
     if not references:
         cfg.refine.references.views = 0

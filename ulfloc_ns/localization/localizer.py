@@ -130,12 +130,13 @@ class Localizer:
         stats["inlier_ratio"] = res.num_inliers / len(qi)
         return Coarse(res.w2c, stats, inl)
 
-    def unchecked(self, coarse: dict, stages: dict) -> Optional[str]:
+    def _unsupported(self, coarse: dict, stages: dict) -> Optional[str]:
         """Why a pose that no render checked (no render-and-match) lacks support, None when it has it:
         the coarse PnP's inliers are `min_inlier_ratio` of the matches, or the reference views' PnP on
         points triangulated in the training images finds `refine.references.min_inliers` inliers.
         `coarse` and `stages` are the query's stats (`QueryResult.stages`' coarse entry and the rest)."""
-        if self.refiner is not None and self.cfg.refine.iters > 0 or coarse["inlier_ratio"] >= self.cfg.min_inlier_ratio:
+        rendered = self.refiner is not None and self.cfg.refine.iters > 0
+        if rendered or coarse["inlier_ratio"] >= self.cfg.min_inlier_ratio:
             return None
         why = (f"coarse PnP: {coarse['inliers']} inliers are {100 * coarse['inlier_ratio']:.1f} % of the matches "
                f"< {100 * self.cfg.min_inlier_ratio:g} %, and no render-and-match checks the pose")
@@ -217,7 +218,8 @@ class Localizer:
         by their position (`000000`, ...), files by their names. The stream is pulled `workers +
         read_ahead` images ahead of the result handed out (a live camera's frames wait that long);
         leaving the loop early finishes the images in flight and pulls no more."""
-        queries = (im if isinstance(im, Query) else self._query(im, camera, f"{i:06d}" if isinstance(im, np.ndarray) else None)
+        queries = (im if isinstance(im, Query) else
+                   self._query(im, camera, f"{i:06d}" if isinstance(im, np.ndarray) else None)
                    for i, im in enumerate(images))
         yield from localized(self, queries, workers, read_ahead, streams, batch)
 
@@ -243,7 +245,7 @@ class Localizer:
             if failure is not None:
                 out.failure_kind, out.failure = "refinement", failure
                 return
-        failure = self.unchecked(coarse.stats, out.stages)
+        failure = self._unsupported(coarse.stats, out.stages)
         if failure is not None:
             out.failure_kind, out.failure = "support", failure
             return
