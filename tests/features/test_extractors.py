@@ -34,3 +34,14 @@ def test_superpoint_needs_weights_and_loads_them(tmp_path, synthetic_scene):
     kp = sp.detect(image(synthetic_scene))
     assert kp.descriptors.shape[1] == 256 and len(kp.keypoints) <= 50
     assert sp.dense(image(synthetic_scene)[None]).shape == (1, 256, 15, 20)
+
+
+def test_detection_hands_over_its_dense_output(tmp_path, synthetic_scene):
+    """`Keypoints.raw` is what `dense(raw=True)` computes for the same image (render-and-match reuses it
+    for a query at the working size), and None when the image was resized before detection."""
+    torch.save(SuperPointNet().state_dict(), tmp_path / "sp.pth")
+    img = torch.nn.functional.interpolate(image(synthetic_scene)[None], (128, 160))[0]
+    for ex in (load_extractor("xfeat", max_keypoints=100), load_extractor("superpoint", superpoint_weights=tmp_path / "sp.pth")):
+        kp = ex.detect_resized(img, 160)
+        assert torch.equal(kp.raw, ex.dense(img[None], raw=True)[0]), ex.name
+        assert ex.detect_resized(img, 320).raw is None

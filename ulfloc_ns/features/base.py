@@ -21,6 +21,9 @@ class Keypoints:
     keypoints: Tensor  # [N,2] (x, y)
     scores: Tensor  # [N]
     descriptors: Tensor  # [N,D]
+    raw: Optional[Tensor] = None
+    """[D,H/8,W/8] the network's dense output for the image, `dense(image[None], raw=True)[0]`, which the
+    detection computed anyway (None when the image was resized first: it is another image's)."""
 
 
 class Extractor(torch.nn.Module):
@@ -50,7 +53,8 @@ class Extractor(torch.nn.Module):
         resized = resize_long_edge(image[None], long_edge)[0]
         kp = self.detect(resized)
         h, w = resized.shape[-2:]
-        kp.keypoints = kp.keypoints * kp.keypoints.new_tensor([W / w, H / h])
+        if (h, w) != (H, W):
+            kp.keypoints, kp.raw = kp.keypoints * kp.keypoints.new_tensor([W / w, H / h]), None
         return kp
 
     def dense_resized(self, image: Tensor, long_edge: Optional[int]) -> Tensor:

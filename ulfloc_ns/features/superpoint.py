@@ -78,4 +78,4 @@ class SuperPoint(Extractor):
         heat = F.softmax(semi, 1)[0, :64].reshape(8, 8, h8, w8).permute(2, 0, 3, 1).reshape(h8 * 8, w8 * 8)
         idx, scores = nms_topk(heat, self.nms_radius, self.threshold, self.max_keypoints, self.border)
         kpts = (idx.float() + 0.5) * torch.tensor([W / (w8 * 8), H / (h8 * 8)], device=idx.device)
-        return Keypoints(kpts, scores, sample_descriptors(F.normalize(desc[0], dim=0), kpts, (W, H)))
+        return Keypoints(kpts, scores, sample_descriptors(F.normalize(desc[0], dim=0), kpts, (W, H)), desc[0])

@@ -68,4 +68,4 @@ class XFeat(Extractor):
         idx, scores = idx[order], scores[order]
         kpts = (idx.float() + 0.5) * torch.tensor([W / (w8 * 8), H / (h8 * 8)], device=idx.device)
         desc = sample_descriptors(F.normalize(feats[0], dim=0), kpts, (W, H))
-        return Keypoints(kpts, scores, desc)
+        return Keypoints(kpts, scores, desc, feats[0])

@@ -72,6 +72,8 @@ class Coarse:
     stats: dict
     keypoints: np.ndarray
     failure: Optional[Tuple[str, str]] = None  # (kind, why)
+    raw: Optional[torch.Tensor] = None
+    """The extractor's raw dense output for the query as given ([D,H/8,W/8], `Keypoints.raw`)."""
 
 
 class Localizer:
@@ -128,7 +130,7 @@ class Localizer:
             return Coarse(None, stats, inl, ("support", f"coarse PnP: the inliers cover {100 * stats['spread']:.1f} % "
                                                         f"of the image < {100 * self.cfg.min_spread:g} %"))
         stats["inlier_ratio"] = res.num_inliers / len(qi)
-        return Coarse(res.w2c, stats, inl)
+        return Coarse(res.w2c, stats, inl, raw=kp.raw)
 
     def _unsupported(self, coarse: dict, stages: dict) -> Optional[str]:
         """Why a pose that no render checked (no render-and-match) lacks support, None when it has it:
@@ -240,7 +242,7 @@ class Localizer:
             return
         out.coarse_w2c = pose = coarse.pose
         if self.refiner is not None:
-            pose, stages, failure = self.refiner.refine(pose, image, img, K, watch)
+            pose, stages, failure = self.refiner.refine(pose, image, img, K, watch, coarse.raw)
             out.stages.update(stages)
             if failure is not None:
                 out.failure_kind, out.failure = "refinement", failure

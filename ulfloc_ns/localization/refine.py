@@ -149,16 +149,20 @@ class Refiner:
         return (res.w2c if stats["accepted"] else None), stats, (p2d, p3d, thr)
 
     def render_and_match(self, pose: np.ndarray, image: torch.Tensor, K: np.ndarray, watch: Optional[Stopwatch] = None,
-                         renders: Optional[Renders] = None):
+                         renders: Optional[Renders] = None, raw: Optional[torch.Tensor] = None):
         """`iters` rounds from `pose` (dataset w2c) for an image [3,H,W] in [0,1] with pinhole K: the final
         pose, each round's stats and the last round's correspondences (see `match_once`); the rounds'
-        renders are kept in `renders`."""
+        renders are kept in `renders`. `raw`: the extractor's raw dense output for the image as it is
+        (`Keypoints.raw`), used when the image is already at the working size (a 640x480 query)."""
         H, W = image.shape[-2:]
         Ww, Hw = self.working_size(W, H)
         watch = watch or Stopwatch()
-        with watch("extract"):
-            resized = F.interpolate(image[None], (Hw, Ww), mode="bicubic", align_corners=False, antialias=True).clamp(0, 1)
-            fq = self.extractor.dense(resized, raw=True)[0]
+        if raw is not None and (Ww, Hw) == (W, H):
+            fq = raw
+        else:
+            with watch("extract"):
+                resized = F.interpolate(image[None], (Hw, Ww), mode="bicubic", align_corners=False, antialias=True).clamp(0, 1)
+                fq = self.extractor.dense(resized, raw=True)[0]
         rounds = []
         for _ in range(self.cfg.iters):
             new, stats, matches = self.match_once(pose, fq, K, W, H, watch, renders)
@@ -183,9 +187,10 @@ class Refiner:
         return nearest_rotation(self.frame.viewmat_to_dataset(view.double().cpu()).numpy()), stats
 
     def refine(self, pose: np.ndarray, image: torch.Tensor, pixels: np.ndarray, K: np.ndarray,
-               watch: Optional[Stopwatch] = None) -> Tuple[np.ndarray, dict, Optional[str]]:
+               watch: Optional[Stopwatch] = None, raw: Optional[torch.Tensor] = None) -> Tuple[np.ndarray, dict, Optional[str]]:
         """The stages from a coarse pose (dataset w2c) for an image [3,H,W] in [0,1] with pinhole K;
-        `pixels` is the same image as [H,W,3] uint8, which the last stage's SIFT reads.
+        `pixels` is the same image as [H,W,3] uint8, which the last stage's SIFT reads; `raw` as in
+        `render_and_match`.
 
         Returns:
             the refined pose; per stage its stats, how far it moved the pose (distance, degrees) and its
@@ -198,7 +203,7 @@ class Refiner:
         watch = watch or Stopwatch()
         if self.cfg.iters > 0:
             t0 = time.perf_counter()
-            pose, rounds, matches = self.render_and_match(pose, image, K, watch, renders)
+            pose, rounds, matches = self.render_and_match(pose, image, K, watch, renders, raw)
             out["render_and_match"] = {"rounds": rounds, "moved": pose_error(pose, coarse),
                                        "seconds": time.perf_counter() - t0}
             if not any(r["accepted"] for r in rounds) and rounds[0]["previous_pose_inliers"] < self.cfg.min_inliers:
