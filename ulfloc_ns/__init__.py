@@ -7,6 +7,8 @@
         result.pose_w2c  # [4,4] world-to-camera in the dataset's frame
     else:
         result.failure_kind, result.failure
+    for result in loc.localize_stream(frames, "PINHOLE 640 480 525 525 320 240"):  # a camera's frames, pipelined
+        ...
 
 `Localizer`, `LocalizeConfig`, `Camera` and `QueryResult` are imported on first use: nerfstudio imports
 this package while it discovers plugins, and that must stay light.
