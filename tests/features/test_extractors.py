@@ -5,6 +5,7 @@ import torch
 
 from ulfloc_ns.common.errors import UserError
 from ulfloc_ns.features import load_extractor
+from ulfloc_ns.features.base import resize_long_edge
 from ulfloc_ns.features.superpoint import SuperPointNet
 
 
@@ -37,11 +38,11 @@ def test_superpoint_needs_weights_and_loads_them(tmp_path, synthetic_scene):
 
 
 def test_detection_hands_over_its_dense_output(tmp_path, synthetic_scene):
-    """`Keypoints.raw` is what `dense(raw=True)` computes for the same image (render-and-match reuses it
-    for a query at the working size), and None when the image was resized before detection."""
+    """`Keypoints.raw` is what `dense(raw=True)` computes for the image the detection ran on (render-and-match
+    reuses it when its grid is the working size's): the query itself, or the query resized first."""
     torch.save(SuperPointNet().state_dict(), tmp_path / "sp.pth")
     img = torch.nn.functional.interpolate(image(synthetic_scene)[None], (128, 160))[0]
     for ex in (load_extractor("xfeat", max_keypoints=100), load_extractor("superpoint", superpoint_weights=tmp_path / "sp.pth")):
         kp = ex.detect_resized(img, 160)
         assert torch.equal(kp.raw, ex.dense(img[None], raw=True)[0]), ex.name
-        assert ex.detect_resized(img, 320).raw is None
+        assert torch.equal(ex.detect_resized(img, 320).raw, ex.dense(resize_long_edge(img[None], 320), raw=True)[0]), ex.name

@@ -199,3 +199,21 @@ def test_coarse_then_reference_view_refinement_alone(localized):
     t0, rot0 = np.median(np.array(coarse), axis=0)
     print(f"coarse {100 * t0:.2f} cm / {rot0:.3f} deg -> reference views {100 * t:.2f} cm / {rot:.3f} deg")
     assert t < 0.6 * t0 and rot < 0.8 * rot0
+
+
+@pytest.mark.parametrize("long_edge, passes", [(640, 2), (REFINE_LONG_EDGE, 3)])
+def test_render_and_match_reuses_the_detection_grid(localized, long_edge, passes):
+    """A 160x120 query is detected at the landmarks' 640-px long edge: at a working size of 640x480
+    render-and-match reuses the detection's grid (one more network pass, for the render), at 320x256 it
+    runs the network on the resized query too."""
+    config_path, lm, _, _, _ = localized
+    cfg = LocalizeConfig(min_inliers=10, mutual=True, refine=RefineConfig(iters=1, long_edge=long_edge))
+    cfg.refine.align.rounds = cfg.refine.references.views = 0
+    tm = load_map(config_path, "cpu")
+    loc = Localizer.from_map(tm, lm, cfg)
+    sizes = []
+    network = loc.extractor._network
+    loc.extractor._network = lambda images: sizes.append(tuple(images.shape[-2:])) or network(images)
+    r = loc.localize(split_queries(tm.split_outputs("test"))[0])
+    assert r.success and len(r.stages["render_and_match"]["rounds"]) == 1
+    assert len(sizes) == passes and sizes[0] == (480, 640)

@@ -22,8 +22,8 @@ class Keypoints:
     scores: Tensor  # [N]
     descriptors: Tensor  # [N,D]
     raw: Optional[Tensor] = None
-    """[D,H/8,W/8] the network's dense output for the image, `dense(image[None], raw=True)[0]`, which the
-    detection computed anyway (None when the image was resized first: it is another image's)."""
+    """[D,h,w] the network's dense output, which the detection computed anyway: `dense(image[None],
+    raw=True)[0]` of the image it ran on (`detect_resized`'s resized one), a grid over the whole image."""
 
 
 class Extractor(torch.nn.Module):
@@ -48,13 +48,13 @@ class Extractor(torch.nn.Module):
 
     def detect_resized(self, image: Tensor, long_edge: Optional[int]) -> Keypoints:
         """`detect` on the image resized to `long_edge` (see `resize_long_edge`), keypoints in the input
-        image's pixels."""
+        image's pixels (`raw` stays the resized image's grid)."""
         H, W = image.shape[-2:]
         resized = resize_long_edge(image[None], long_edge)[0]
         kp = self.detect(resized)
         h, w = resized.shape[-2:]
         if (h, w) != (H, W):
-            kp.keypoints, kp.raw = kp.keypoints * kp.keypoints.new_tensor([W / w, H / h]), None
+            kp.keypoints = kp.keypoints * kp.keypoints.new_tensor([W / w, H / h])
         return kp
 
     def dense_resized(self, image: Tensor, long_edge: Optional[int]) -> Tensor:

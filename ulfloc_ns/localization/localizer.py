@@ -73,7 +73,7 @@ class Coarse:
     keypoints: np.ndarray
     failure: Optional[Tuple[str, str]] = None  # (kind, why)
     raw: Optional[torch.Tensor] = None
-    """The extractor's raw dense output for the query as given ([D,H/8,W/8], `Keypoints.raw`)."""
+    """The extractor's raw dense output over the query from its detection ([D,h,w], `Keypoints.raw`)."""
 
 
 class Localizer:

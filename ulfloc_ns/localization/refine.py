@@ -152,12 +152,14 @@ class Refiner:
                          renders: Optional[Renders] = None, raw: Optional[torch.Tensor] = None):
         """`iters` rounds from `pose` (dataset w2c) for an image [3,H,W] in [0,1] with pinhole K: the final
         pose, each round's stats and the last round's correspondences (see `match_once`); the rounds'
-        renders are kept in `renders`. `raw`: the extractor's raw dense output for the image as it is
-        (`Keypoints.raw`), used when the image is already at the working size (a 640x480 query)."""
+        renders are kept in `renders`. `raw`: the extractor's raw dense output over the whole image from
+        the detection (`Keypoints.raw`), used when its grid is the working size's: a 640x480 query, or one
+        that the detection's resizing and the network's rounding to multiples of 32 took to the working
+        size (a 640x360 or 360x640 map's query, 1080x1920 ones detected at 640 px)."""
         H, W = image.shape[-2:]
         Ww, Hw = self.working_size(W, H)
         watch = watch or Stopwatch()
-        if raw is not None and (Ww, Hw) == (W, H):
+        if raw is not None and tuple(raw.shape[-2:]) == (Hw // 8, Ww // 8):
             fq = raw
         else:
             with watch("extract"):
