@@ -217,3 +217,19 @@ def test_render_and_match_reuses_the_detection_grid(localized, long_edge, passes
     r = loc.localize(split_queries(tm.split_outputs("test"))[0])
     assert r.success and len(r.stages["render_and_match"]["rounds"]) == 1
     assert len(sizes) == passes and sizes[0] == (480, 640)
+
+
+def test_direct_alignment_shares_render_and_match_s_renders(localized):
+    """With both stages at a 160-px long edge, render-and-match works at 160x128 (sides in multiples of 32)
+    and direct alignment at that size too, not the query's 160x120: the coarse pose is rendered once."""
+    config_path, lm, _, _, _ = localized
+    cfg = LocalizeConfig(min_inliers=10, mutual=True, refine=RefineConfig(iters=1, long_edge=160))
+    cfg.refine.align.long_edge, cfg.refine.align.rounds, cfg.refine.references.views = 160, 1, 0
+    tm = load_map(config_path, "cpu")
+    loc = Localizer.from_map(tm, lm, cfg)
+    renders = []
+    render = tm.model.render
+    tm.model.render = lambda view, K, W, H, *a: renders.append((view.numpy().tobytes(), W, H)) or render(view, K, W, H, *a)
+    r = loc.localize(split_queries(tm.split_outputs("test"))[0])
+    assert r.success and "align" in r.stages
+    assert {(W, H) for _, W, H in renders} == {(160, 128)} and len(set(renders)) == len(renders) >= 2

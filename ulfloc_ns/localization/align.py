@@ -35,7 +35,8 @@ class AlignConfig:
     rounds: int = 3
     """Render-and-solve rounds at most (each costs one render); 0 turns the stage off."""
     long_edge: int = 640
-    """Working resolution: the query shrunk (never enlarged) to this long edge."""
+    """Working resolution: the query shrunk (never enlarged) to this long edge; render-and-match's working
+    size (sides rounded to multiples of 32) where that has the same long edge, to share its renders."""
     levels: int = 3
     """Pyramid levels, each half the size of the one before: the coarsest one pulls in errors of a few
     pixels at full size."""

@@ -177,12 +177,17 @@ class Refiner:
     def align(self, image: torch.Tensor, K: np.ndarray, poses: List[np.ndarray],
               renders: Optional[Renders] = None) -> Tuple[np.ndarray, dict]:
         """Direct alignment of an image [3,H,W] in [0,1] with pinhole K, from the best fitting of the
-        earlier stages' poses (dataset w2c); at most `align.long_edge` pixels (never enlarged). A start
-        that render-and-match rendered at this size is not rendered again (`renders`)."""
+        earlier stages' poses (dataset w2c); at most `align.long_edge` pixels (never enlarged), at
+        render-and-match's working size when that has the same long edge. A start that render-and-match
+        rendered at this size is not rendered again (`renders`)."""
         H, W = image.shape[-2:]
         s = min(1.0, self.cfg.align.long_edge / max(W, H))
         Wa, Ha = max(1, round(W * s)), max(1, round(H * s))
-        query = image if s == 1 else F.interpolate(image[None], (Ha, Wa), mode="area")[0]
+        if self.cfg.iters > 0 and max(self.working_size(W, H)) == max(Wa, Ha):
+            # render-and-match's long edge too, its sides rounded to multiples of 32 (360x640 -> 352x640):
+            # aligning at its size shares its renders of the starts
+            Wa, Ha = self.working_size(W, H)
+        query = image if (Wa, Ha) == (W, H) else F.interpolate(image[None], (Ha, Wa), mode="area")[0]
         Ka = scale_intrinsics(torch.from_numpy(K), Wa / W, Ha / H).float().to(image.device)
         views = [self.frame.viewmat_to_model(torch.from_numpy(p)).float().to(image.device) for p in poses]
         view, stats = align(lambda v: self.render_view(v, Ka, Wa, Ha, renders), query, Ka, views, self.cfg.align)
