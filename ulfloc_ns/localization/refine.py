@@ -153,9 +153,9 @@ class Refiner:
         """`iters` rounds from `pose` (dataset w2c) for an image [3,H,W] in [0,1] with pinhole K: the final
         pose, each round's stats and the last round's correspondences (see `match_once`); the rounds'
         renders are kept in `renders`. `raw`: the extractor's raw dense output over the whole image from
-        the detection (`Keypoints.raw`), used when its grid is the working size's: a 640x480 query, or one
-        that the detection's resizing and the network's rounding to multiples of 32 took to the working
-        size (a 640x360 or 360x640 map's query, 1080x1920 ones detected at 640 px)."""
+        the detection (`Keypoints.raw`), used when its grid is the working size's, as for queries detected
+        at the landmarks' 640-px long edge (640x480 as it is, 160x120 enlarged to 640x480, 1080x1920 shrunk
+        to 360x640, which the network rounds to 352x640)."""
         H, W = image.shape[-2:]
         Ww, Hw = self.working_size(W, H)
         watch = watch or Stopwatch()
