@@ -183,10 +183,11 @@ class Refiner:
         H, W = image.shape[-2:]
         s = min(1.0, self.cfg.align.long_edge / max(W, H))
         Wa, Ha = max(1, round(W * s)), max(1, round(H * s))
-        if self.cfg.iters > 0 and max(self.working_size(W, H)) == max(Wa, Ha):
+        Ww, Hw = self.working_size(W, H)
+        if self.cfg.iters > 0 and max(Ww, Hw) == max(Wa, Ha):
             # render-and-match's long edge too, its sides rounded to multiples of 32 (360x640 -> 352x640):
             # aligning at its size shares its renders of the starts
-            Wa, Ha = self.working_size(W, H)
+            Wa, Ha = Ww, Hw
         query = image if (Wa, Ha) == (W, H) else F.interpolate(image[None], (Ha, Wa), mode="area")[0]
         Ka = scale_intrinsics(torch.from_numpy(K), Wa / W, Ha / H).float().to(image.device)
         views = [self.frame.viewmat_to_model(torch.from_numpy(p)).float().to(image.device) for p in poses]
