@@ -53,8 +53,7 @@ class Extractor(torch.nn.Module):
         resized = resize_long_edge(image[None], long_edge)[0]
         kp = self.detect(resized)
         h, w = resized.shape[-2:]
-        if (h, w) != (H, W):
-            kp.keypoints = kp.keypoints * kp.keypoints.new_tensor([W / w, H / h])
+        kp.keypoints = kp.keypoints * kp.keypoints.new_tensor([W / w, H / h])
         return kp
 
     def dense_resized(self, image: Tensor, long_edge: Optional[int]) -> Tensor:

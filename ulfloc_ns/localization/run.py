@@ -144,8 +144,8 @@ def localized(localizer, queries: Iterable[Query], workers: int = 1, read_ahead:
               streams: bool = False, batch: int = 1) -> Iterator[QueryResult]:
     """The results of `queries` (a list, or a stream pulled as slots free), in their order. A background
     thread reads, decodes and undistorts the images of the next `workers + read_ahead` queries; `workers`
-    threads localize that many queries at once (torch, OpenCV and poselib release the GIL, so one query's reading, SIFT and RANSAC overlap
-    another's extraction and rendering). With `streams`, on a CUDA localizer (`localizer.device`), each
+    threads localize that many queries at once (torch, OpenCV and poselib release the GIL, so one query's
+    reading, SIFT and RANSAC overlap another's extraction and rendering). With `streams`, on a CUDA localizer (`localizer.device`), each
     worker queues its kernels on its own stream; with `batch` > 1 (a Localizer's), the workers' network
     calls and renders that meet run in batches of up to `batch` (`batching.py`; not with `streams`).
     Each query's result is the serial loop's (to rounding, with batches): the localizer keeps no state
