@@ -78,8 +78,12 @@ def test_outputs_round_trip_and_resume(localized):
     assert set(poses) == {r["name"] for r in ok}
     for r in ok:
         assert np.abs(poses[r["name"]] - np.array(r["pose_w2c"])).max() < 1e-9
-        assert {"coarse", "render_and_match", "align", "references"} <= set(r["stages"]) and r["stages"]["align"]["stopped"]
-        assert len(r["stages"]["references"]["views"]) == 5 and r["stages"]["references"]["stopped"]
+        assert {"coarse", "render_and_match", "references"} <= set(r["stages"])
+        references = r["stages"]["references"]
+        assert len(references["views"]) == 5 and references["stopped"]
+        # direct alignment only where the reference views did not replace the matched pose
+        first = references.get("before_align", references)
+        assert ("align" in r["stages"]) == ("before_align" in references) == (not first["replaced"])
     assert all(r["failure"] and r["failure_kind"] for r in results if not r["success"])  # failures say why, no pose
     run_json = json.loads((run / "run.json").read_text())
     assert run_json["settings"]["refine"]["iters"] == 2 and len(run_json["landmarks"]["sha256"]) == 64
@@ -233,3 +237,23 @@ def test_direct_alignment_shares_render_and_match_s_renders(localized):
     r = loc.localize(split_queries(tm.split_outputs("test"))[0])
     assert r.success and "align" in r.stages
     assert {(W, H) for _, W, H in renders} == {(160, 128)} and len(set(renders)) == len(renders) >= 2
+
+
+def test_direct_alignment_only_where_the_reference_views_keep_the_pose(localized):
+    """Where the reference-view stage replaces render-and-match's pose, direct alignment is skipped; where
+    it cannot (here: more inliers needed than there are points), alignment runs, the stage runs again from
+    the aligned pose, and the pose is the one refined without reference views."""
+    config_path, lm, _, _, _ = localized
+    cfg = LocalizeConfig(min_inliers=10, mutual=True, refine=RefineConfig(iters=1, long_edge=160))
+    cfg.refine.align.long_edge, cfg.refine.align.rounds = 160, 1
+    tm = load_map(config_path, "cpu")
+    query = split_queries(tm.split_outputs("test"))[0]
+    r = Localizer.from_map(tm, lm, cfg).localize(query)
+    assert r.success and "align" not in r.stages and r.stages["references"]["replaced"]
+    cfg.refine.references.min_inliers = 10**6
+    kept = Localizer.from_map(tm, lm, cfg).localize(query)
+    references = kept.stages["references"]
+    assert kept.success and "align" in kept.stages and not references["replaced"] and not references["before_align"]["replaced"]
+    cfg.refine.references.views = 0
+    without = Localizer.from_map(tm, lm, cfg).localize(query)
+    assert "align" in without.stages and np.array_equal(kept.pose_w2c, without.pose_w2c)

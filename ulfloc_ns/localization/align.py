@@ -16,7 +16,7 @@ pixels the solve never saw (brightness fitted on the first colour, residual on t
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable, List, Optional, Sequence, Tuple, Union
+from typing import Callable, List, Literal, Optional, Sequence, Tuple, Union
 
 import cv2
 import numpy as np
@@ -34,6 +34,13 @@ Render = Callable[[Tensor], Tuple[Tensor, Tensor, Tensor]]
 class AlignConfig:
     rounds: int = 3
     """Render-and-solve rounds at most (each costs one render); 0 turns the stage off."""
+    when: Literal["fallback", "always"] = "fallback"
+    """fallback: only for queries whose pose the reference-view stage does not replace from the earlier
+    stages' pose (that stage then runs again from the aligned pose), and for every query without that
+    stage; always: before the reference-view stage for every query. Where that stage replaces the pose,
+    its start only picked the training views: on fox x3 the same 9 poses either way, on redkitchen's
+    640x480 photos 0.461 cm / 0.187 deg always, 0.461 / 0.192 with the fallback (2 of 25 queries
+    aligned), at 0.37 -> 0.70 queries/s on a 2-core CPU (docs/benchmarks.md, session 20)."""
     long_edge: int = 640
     """Working resolution: the query shrunk (never enlarged) to this long edge; render-and-match's working
     size (sides rounded to multiples of 32) where that has the same long edge, to share its renders."""

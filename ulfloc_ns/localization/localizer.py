@@ -1,8 +1,8 @@
 """The localizer: one query in, one `QueryResult` out.
 
 Per query: detect keypoints, match them to the landmarks, PnP (coarse); then refinement against the map
-(`refine.py`: render-and-match rounds, then direct alignment). A pose is reported only when the
-evidence supports it:
+(`refine.py`: render-and-match rounds, the training views nearest the pose, direct alignment where those
+views do not replace the pose). A pose is reported only when the evidence supports it:
 - coarse: at least `min_inliers` PnP inliers counted over distinct landmarks and distinct keypoints
   (many keypoints matched to one landmark count once), spread over at least `min_spread` of the image;
   without render-and-match, which is the check below, also `min_inlier_ratio` of the matches as

@@ -173,10 +173,15 @@ class References:
             feats[1].record_stream(torch.cuda.current_stream(feats[1].device))
         return feats
 
-    def match(self, pose: np.ndarray, image: np.ndarray) -> ViewMatches:
-        """SIFT matches of an [H,W,3] uint8 image with the `views` training views nearest `pose` (dataset w2c)."""
-        xq_all, dq = sift(image, self.cfg.long_edge, self.cfg.features)
-        dq = dq.to(self.device)
+    def query_features(self, image: np.ndarray) -> Tuple[np.ndarray, torch.Tensor]:
+        """A query's SIFT keypoints [N,2] and descriptors [N,128] (on the matching device), of an [H,W,3]
+        uint8 image: computed once for every `refine` of that query."""
+        xy, desc = sift(image, self.cfg.long_edge, self.cfg.features)
+        return xy, desc.to(self.device)
+
+    def match(self, pose: np.ndarray, query: Tuple[np.ndarray, torch.Tensor]) -> ViewMatches:
+        """Matches of a query's `query_features` with the `views` training views nearest `pose` (dataset w2c)."""
+        xq_all, dq = query
         xq, xr, ref, poses, Ks, names = [], [], [], [], [], []
         for i in self.nearest(pose, self.cfg.views):
             feats = self.features(i)
@@ -194,9 +199,10 @@ class References:
             return ViewMatches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, int), np.zeros((0, 4, 4)), np.zeros((0, 3, 3)), [])
         return ViewMatches(np.concatenate(xq), np.concatenate(xr), np.concatenate(ref), np.stack(poses), np.stack(Ks), names)
 
-    def refine(self, pose: np.ndarray, image: np.ndarray, K: np.ndarray) -> Tuple[np.ndarray, dict]:
-        """`match`, then `solve`, for an [H,W,3] uint8 image with pinhole K."""
-        return solve(pose, K, image.shape[1], image.shape[0], self.match(pose, image), self.cfg)
+    def refine(self, pose: np.ndarray, query: Tuple[np.ndarray, torch.Tensor], K: np.ndarray, W: int, H: int
+               ) -> Tuple[np.ndarray, dict]:
+        """`match`, then `solve`, for a W x H query with pinhole K, given as its `query_features`."""
+        return solve(pose, K, W, H, self.match(pose, query), self.cfg)
 
 
 def triangulate(views: ViewMatches, min_angle: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -240,10 +246,10 @@ def solve(pose: np.ndarray, K: np.ndarray, W: int, H: int, views: ViewMatches, c
     `pose` (dataset w2c), which it replaces only under the convergence rule (see the module docstring).
 
     Returns:
-        the pose and the stage's stats.
+        the pose and the stage's stats (`replaced`: whether the pose is new).
     """
     counts = np.bincount(views.ref, minlength=len(views.names))
-    stats: dict = {"views": views.names, "matches": counts.tolist()}
+    stats: dict = {"views": views.names, "matches": counts.tolist(), "replaced": False}
     s = max(W, H) / 640
     p2d, p3d, err = triangulate(views, cfg.min_angle)
     bound = next((b for b in cfg.triangulation_error if (err < b * s).sum() >= cfg.min_points), cfg.triangulation_error[-1])
@@ -269,7 +275,7 @@ def solve(pose: np.ndarray, K: np.ndarray, W: int, H: int, views: ViewMatches, c
         return pose, stats
     full = solve_pnp(p2d, p3d, K, W, H, thr)
     if full is not None and judged(full.w2c) < stats["holdout_cost"][1]:
-        stats["inliers"], stats["stopped"] = full.num_inliers, "converged"
+        stats.update(inliers=full.num_inliers, stopped="converged", replaced=True)
         return full.w2c, stats
-    stats["stopped"] = "converged (held-out points left out)"
+    stats.update(stopped="converged (held-out points left out)", replaced=True)
     return first.w2c, stats

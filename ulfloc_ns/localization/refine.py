@@ -1,4 +1,4 @@
-"""Refinement of a coarse pose against the trained map: render-and-match rounds, then direct alignment.
+"""Refinement of a coarse pose against the trained map: render-and-match, the reference views, direct alignment.
 
 Render-and-match (the paper's dense stage): render RGB + depth at the current pose, match dense
 features of render and query (`dense.py`), lift the render's pixels with its depth, PnP again. A
@@ -7,11 +7,14 @@ of the round's correspondences, and on them its robust (MSAC) reprojection cost 
 pose's. Its matches live on a 1/8 grid with learned sub-cell
 offsets, which leaves errors of a few tenths of a pixel.
 
-Direct alignment (`align.py`) then starts from whichever of the coarse and render-and-match poses a
-render fits best on held-out pixels, and aligns the render to the query photometrically.
-
-Last, `references.py` matches the query with the real training images nearest its pose and solves
+Then `references.py` matches the query with the real training images nearest its pose and solves
 PnP on the points those sharp images triangulate: past the map's precision.
+
+Direct alignment (`align.py`) runs where that stage does not replace the pose (or is off): it starts
+from whichever of the coarse and render-and-match poses a render fits best on held-out pixels and
+aligns the render to the query photometrically; the reference views are then tried again from its
+pose. Where they replace the pose, the pose they started from only picked the views, so aligning first
+would cost the most of any stage for the same result (`AlignConfig.when`).
 """
 
 from __future__ import annotations
@@ -197,12 +200,13 @@ class Refiner:
     def refine(self, pose: np.ndarray, image: torch.Tensor, pixels: np.ndarray, K: np.ndarray,
                watch: Optional[Stopwatch] = None, raw: Optional[torch.Tensor] = None) -> Tuple[np.ndarray, dict, Optional[str]]:
         """The stages from a coarse pose (dataset w2c) for an image [3,H,W] in [0,1] with pinhole K;
-        `pixels` is the same image as [H,W,3] uint8, which the last stage's SIFT reads; `raw` as in
+        `pixels` is the same image as [H,W,3] uint8, which the reference views' SIFT reads; `raw` as in
         `render_and_match`.
 
         Returns:
             the refined pose; per stage its stats, how far it moved the pose (distance, degrees) and its
-            time in seconds; and, when the renders do not support the pose, why (the pose is then not
+            time in seconds (the reference views' try before direct alignment, when alignment ran after
+            it, under `references.before_align`); and, when the renders do not support the pose, why (the pose is then not
             to be reported): no render-and-match round found `min_inliers`, and the first round's dense
             correspondences agree with the coarse pose fewer times.
         """
@@ -219,6 +223,21 @@ class Refiner:
                 return coarse, out, (f"render at the coarse pose: {r['previous_pose_inliers']} of {r['correspondences']} "
                                      f"dense matches agree with it (< {self.cfg.min_inliers}), PnP finds {r['inliers']} "
                                      f"(< {self.needed_inliers(r['correspondences'])})")
+        H, W = pixels.shape[:2]
+        query_sift, first = None, None
+        if self.references is not None:
+            t0 = time.perf_counter()
+            with watch("references"):
+                query_sift = self.references.query_features(pixels)
+                if self.cfg.align.rounds > 0 and self.cfg.align.when == "fallback":
+                    # Where the reference views' PnP replaces the pose, the pose it started from only picked
+                    # the views: aligning first would cost the most of any stage for the same result.
+                    new, first = self.references.refine(pose, query_sift, K, W, H)
+            if first is not None:
+                first.update(moved=pose_error(new, pose), seconds=time.perf_counter() - t0)
+                if first["replaced"]:
+                    out["references"] = first
+                    return new, out, None
         if self.cfg.align.rounds > 0:
             t0 = time.perf_counter()
             before = pose
@@ -237,6 +256,8 @@ class Refiner:
             t0 = time.perf_counter()
             before = pose
             with watch("references"):
-                pose, stats = self.references.refine(pose, pixels, K)
+                pose, stats = self.references.refine(pose, query_sift, K, W, H)
             out["references"] = {**stats, "moved": pose_error(pose, before), "seconds": time.perf_counter() - t0}
+            if first is not None:
+                out["references"]["before_align"] = first
         return pose, out, None

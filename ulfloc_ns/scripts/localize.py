@@ -109,7 +109,7 @@ class Consistency:
 
 @dataclass
 class Localize:
-    """Localize queries: coarse PnP against the landmarks, then render-and-match and direct alignment."""
+    """Localize queries: coarse PnP against the landmarks, then refinement against the map and its training images."""
 
     load_config: Path
     """config.yml of an `ns-train ulfloc` run."""
