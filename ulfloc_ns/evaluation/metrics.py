@@ -56,7 +56,8 @@ def summary_header(thresholds: str, scene_units: bool) -> dict:
 def summarize_results(results: List[QueryResult], thresholds: str, scene_units: bool) -> dict:
     """summary.json of a run: per stage (`coarse`: the coarse poses, for queries that got one; `final`: the
     reported poses) the medians and recalls when every query has ground truth; failures by kind and by
-    query; time per query and per stage."""
+    query; time per query and per stage (a stage's mean over all timed queries, 0 where it did not run:
+    direct alignment runs for few)."""
     scale, unit = units(scene_units)
     thr = THRESHOLDS[thresholds]
     out = summary_header(thresholds, scene_units)
@@ -69,7 +70,8 @@ def summarize_results(results: List[QueryResult], thresholds: str, scene_units: 
     kinds = [r.failure_kind or "unknown" for r in results if not r.success]
     out.update(num_queries=len(results), num_localized=sum(r.success for r in results),
                seconds_per_query=float(np.mean(times)) if times else None,
-               seconds_per_stage={k: float(np.mean([r.timing_s[k] for r in results if k in r.timing_s])) for k in stages},
+               seconds_per_stage={k: float(np.mean([r.timing_s.get(k, 0.0) for r in results if "total" in r.timing_s]))
+                                  for k in stages},
                failures_by_kind={k: kinds.count(k) for k in sorted(set(kinds))},
                failures={r.name: r.failure for r in results if not r.success})
     return out
