@@ -39,10 +39,11 @@ from .references import ReferenceConfig, References
 
 @dataclass
 class RefineConfig:
-    iters: int = 2
+    iters: int = 1
     """Render-and-match rounds (the first one that is not kept ends them). A second round, rendered at the
-    first one's pose, takes the final error from 0.77x/0.42x to 0.61x/0.36x the coarse one on the CPU demo
-    map and fox x8's recall at 0.01 units / 1 deg from 33 to 56 % (docs/benchmarks.md, session 7)."""
+    first one's pose, improved render-and-match's own result (session 7), but the reference views after it
+    keep nothing of that: on seven maps the same medians and recall with one round as with two, at 30 to
+    40 % more queries/s on a CPU (docs/benchmarks.md, session 20)."""
     long_edge: int = 640
     """Working resolution of render-and-match (sides rounded to multiples of 32). Smaller queries are
     enlarged and the map rendered at this size: the 1/8 matching grid errs by a few pixels whatever the
