@@ -41,9 +41,9 @@ from .references import ReferenceConfig, References
 class RefineConfig:
     iters: int = 1
     """Render-and-match rounds (the first one that is not kept ends them). A second round, rendered at the
-    first one's pose, improved render-and-match's own result (session 7), but the reference views after it
-    keep nothing of that: on seven maps the same medians and recall with one round as with two, at 30 to
-    40 % more queries/s on a CPU (docs/benchmarks.md, session 20)."""
+    first one's pose, improved render-and-match's own result (session 7), but not the reference views'
+    after it: on seven maps one round gave medians within 0.5 % of two rounds' and the same or higher
+    recall, at 30 to 40 % more queries/s on a CPU (docs/benchmarks.md, session 20)."""
     long_edge: int = 640
     """Working resolution of render-and-match (sides rounded to multiples of 32). Smaller queries are
     enlarged and the map rendered at this size: the 1/8 matching grid errs by a few pixels whatever the
@@ -206,10 +206,10 @@ class Refiner:
 
         Returns:
             the refined pose; per stage its stats, how far it moved the pose (distance, degrees) and its
-            time in seconds (the reference views' try before direct alignment, when alignment ran after
-            it, under `references.before_align`); and, when the renders do not support the pose, why (the pose is then not
-            to be reported): no render-and-match round found `min_inliers`, and the first round's dense
-            correspondences agree with the coarse pose fewer times.
+            time in seconds (when direct alignment ran, the reference views' try before it is under
+            `references.before_align`); and, when the renders do not support the pose, why (the pose is
+            then not to be reported): no render-and-match round found `min_inliers`, and the first
+            round's dense correspondences agree with the coarse pose fewer times.
         """
         out: dict = {}
         coarse, matches, renders = pose, None, {}
