@@ -69,7 +69,6 @@ def localized(trained, tmp_path_factory):
     out = tmp_path_factory.mktemp("loc")
     lm = BuildLandmarks(config_path, output=out / "landmarks.pt", device="cpu").main()
     loc = Localize(config_path, out / "run", landmarks=lm, device="cpu", pictures=True)
-    loc.settings.refine.iters = 2
     loc.settings.refine.long_edge = REFINE_LONG_EDGE
     loc.settings.mutual = True
     loc.settings.min_inliers = 10

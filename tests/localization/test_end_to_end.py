@@ -86,7 +86,7 @@ def test_outputs_round_trip_and_resume(localized):
         assert ("align" in r["stages"]) == ("before_align" in references) == (not first["replaced"])
     assert all(r["failure"] and r["failure_kind"] for r in results if not r["success"])  # failures say why, no pose
     run_json = json.loads((run / "run.json").read_text())
-    assert run_json["settings"]["refine"]["iters"] == 2 and len(run_json["landmarks"]["sha256"]) == 64
+    assert run_json["settings"]["refine"]["iters"] == RefineConfig().iters and len(run_json["landmarks"]["sha256"]) == 64
     lines = (run / "results.jsonl").read_text().splitlines()
     again = loc.main()  # resumes: nothing is recomputed
     assert (run / "results.jsonl").read_text().splitlines() == lines
@@ -112,7 +112,7 @@ def test_torchrun_shards_merge_to_single_process_outputs(localized, tmp_path):
     out = tmp_path / "sharded"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
            "-m", "ulfloc_ns.scripts.localize", "localize", "--load-config", str(config_path), "--landmarks", str(lm),
-           "--output-dir", str(out), "--device", "cpu", "--refine.iters", "2", "--refine.long-edge", str(REFINE_LONG_EDGE),
+           "--output-dir", str(out), "--device", "cpu", "--refine.long-edge", str(REFINE_LONG_EDGE),
            "--refine.min-inliers", "10", "--mutual", "--min-inliers", "10"]
     # As many threads per process as the single run had (torchrun would set 1): the same float reductions,
     # so that no near-tie (a top-k keypoint, a RANSAC sample) can go the other way.
