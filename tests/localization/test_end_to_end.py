@@ -240,9 +240,9 @@ def test_direct_alignment_shares_render_and_match_s_renders(localized):
 
 
 def test_direct_alignment_only_where_the_reference_views_keep_the_pose(localized):
-    """Where the reference-view stage replaces render-and-match's pose, direct alignment is skipped; where
-    it cannot (here: more inliers needed than there are points), alignment runs, the stage runs again from
-    the aligned pose, and the pose is the one refined without reference views."""
+    """Where the reference-view stage replaces render-and-match's pose, direct alignment is skipped (unless
+    `align.when` is "always"); where it cannot (here: more inliers needed than there are points), alignment
+    runs, the stage runs again from the aligned pose, and the pose is the one refined without reference views."""
     config_path, lm, _, _, _ = localized
     cfg = LocalizeConfig(min_inliers=10, mutual=True, refine=RefineConfig(iters=1, long_edge=160))
     cfg.refine.align.long_edge, cfg.refine.align.rounds = 160, 1
@@ -250,6 +250,10 @@ def test_direct_alignment_only_where_the_reference_views_keep_the_pose(localized
     query = split_queries(tm.split_outputs("test"))[0]
     r = Localizer.from_map(tm, lm, cfg).localize(query)
     assert r.success and "align" not in r.stages and r.stages["references"]["replaced"]
+    cfg.refine.align.when = "always"  # the other order: alignment, then the reference views once
+    always = Localizer.from_map(tm, lm, cfg).localize(query)
+    assert always.success and "align" in always.stages and "before_align" not in always.stages["references"]
+    cfg.refine.align.when = "fallback"
     cfg.refine.references.min_inliers = 10**6
     kept = Localizer.from_map(tm, lm, cfg).localize(query)
     references = kept.stages["references"]
