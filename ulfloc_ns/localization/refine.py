@@ -226,19 +226,17 @@ class Refiner:
                                      f"(< {self.needed_inliers(r['correspondences'])})")
         H, W = pixels.shape[:2]
         query_sift, first = None, None
-        if self.references is not None:
+        if self.references is not None and self.cfg.align.rounds > 0 and self.cfg.align.when == "fallback":
+            # Where the reference views' PnP replaces the pose, the pose it started from only picked the
+            # views: aligning first would cost the most of any stage for the same result.
             t0 = time.perf_counter()
             with watch("references"):
                 query_sift = self.references.query_features(pixels)
-                if self.cfg.align.rounds > 0 and self.cfg.align.when == "fallback":
-                    # Where the reference views' PnP replaces the pose, the pose it started from only picked
-                    # the views: aligning first would cost the most of any stage for the same result.
-                    new, first = self.references.refine(pose, query_sift, K, W, H)
-            if first is not None:
-                first.update(moved=pose_error(new, pose), seconds=time.perf_counter() - t0)
-                if first["replaced"]:
-                    out["references"] = first
-                    return new, out, None
+                new, first = self.references.refine(pose, query_sift, K, W, H)
+            first.update(moved=pose_error(new, pose), seconds=time.perf_counter() - t0)
+            if first["replaced"]:
+                out["references"] = first
+                return new, out, None
         if self.cfg.align.rounds > 0:
             t0 = time.perf_counter()
             before = pose
@@ -257,6 +255,8 @@ class Refiner:
             t0 = time.perf_counter()
             before = pose
             with watch("references"):
+                if query_sift is None:  # computed once: the try before alignment made it
+                    query_sift = self.references.query_features(pixels)
                 pose, stats = self.references.refine(pose, query_sift, K, W, H)
             out["references"] = {**stats, "moved": pose_error(pose, before), "seconds": time.perf_counter() - t0}
             if first is not None:
