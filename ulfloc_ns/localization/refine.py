@@ -227,8 +227,7 @@ class Refiner:
         H, W = pixels.shape[:2]
         query_sift, first = None, None
         if self.references is not None and self.cfg.align.rounds > 0 and self.cfg.align.when == "fallback":
-            # Where the reference views' PnP replaces the pose, the pose it started from only picked the
-            # views: aligning first would cost the most of any stage for the same result.
+            # the reference views first, alignment only if they keep the pose (see the module docstring)
             t0 = time.perf_counter()
             with watch("references"):
                 query_sift = self.references.query_features(pixels)
@@ -255,7 +254,7 @@ class Refiner:
             t0 = time.perf_counter()
             before = pose
             with watch("references"):
-                if query_sift is None:  # computed once: the try before alignment made it
+                if query_sift is None:  # else the try before alignment made it
                     query_sift = self.references.query_features(pixels)
                 pose, stats = self.references.refine(pose, query_sift, K, W, H)
             out["references"] = {**stats, "moved": pose_error(pose, before), "seconds": time.perf_counter() - t0}
