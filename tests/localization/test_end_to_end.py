@@ -258,6 +258,13 @@ def test_direct_alignment_only_where_the_reference_views_keep_the_pose(localized
     kept = Localizer.from_map(tm, lm, cfg).localize(query)
     references = kept.stages["references"]
     assert kept.success and "align" in kept.stages and not references["replaced"] and not references["before_align"]["replaced"]
+    # alignment that keeps the pose the first try started from: that try's result is reused, not repeated
+    loc = Localizer.from_map(tm, lm, cfg)
+    tries, refine = [], loc.refiner.references.refine
+    loc.refiner.references.refine = lambda *a: tries.append(a[0]) or refine(*a)
+    loc.refiner.align = lambda image, K, poses, renders: (poses[-1], {"stopped": "kept"})
+    same = loc.localize(query)
+    assert len(tries) == 1 and same.stages["references"]["reused"] and not same.stages["references"]["replaced"]
     cfg.refine.references.views = 0
     without = Localizer.from_map(tm, lm, cfg).localize(query)
     assert "align" in without.stages and np.array_equal(kept.pose_w2c, without.pose_w2c)

@@ -207,7 +207,8 @@ class Refiner:
         Returns:
             the refined pose; per stage its stats, how far it moved the pose (distance, degrees) and its
             time in seconds (when direct alignment ran, the reference views' try before it is under
-            `references.before_align`); and, when the renders do not support the pose, why (the pose is
+            `references.before_align`, and where alignment kept the pose that try's result is reused:
+            `references.reused`); and, when the renders do not support the pose, why (the pose is
             then not to be reported): no render-and-match round found `min_inliers`, and the first
             round's dense correspondences agree with the coarse pose fewer times.
         """
@@ -225,7 +226,7 @@ class Refiner:
                                      f"dense matches agree with it (< {self.cfg.min_inliers}), PnP finds {r['inliers']} "
                                      f"(< {self.needed_inliers(r['correspondences'])})")
         H, W = pixels.shape[:2]
-        query_sift, first = None, None
+        query_sift, first, first_from = None, None, pose
         if self.references is not None and self.cfg.align.rounds > 0 and self.cfg.align.when == "fallback":
             # the reference views first, alignment only if they keep the pose (see the module docstring)
             t0 = time.perf_counter()
@@ -250,7 +251,10 @@ class Refiner:
                 if support[0] < self.cfg.align.min_match_support * support[1]:
                     pose, stats["stopped"] = before, stats["stopped"] + "; undone: contradicts the matches"
             out["align"] = {**stats, "moved": pose_error(pose, before), "seconds": time.perf_counter() - t0}
-        if self.references is not None:
+        if first is not None and np.array_equal(pose, first_from):
+            # alignment kept the pose the first try started from: a second try would repeat it
+            out["references"] = {**first, "seconds": 0.0, "reused": True, "before_align": first}
+        elif self.references is not None:
             t0 = time.perf_counter()
             before = pose
             with watch("references"):
