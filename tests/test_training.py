@@ -1,10 +1,13 @@
 """Training `ulfloc` on the CPU through nerfstudio's real Trainer, and reloading the run."""
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import torch
 
+from ulfloc_ns.common.geometry import opengl_c2w_to_viewmat
 from ulfloc_ns.evaluation.render_metrics import split_psnr
 from ulfloc_ns.loading import TrainedMap, load_map
 
@@ -25,17 +28,25 @@ def test_training_improves_and_writes_run(trained):
 
 
 def test_reloaded_map_renders_like_the_trained_one(trained):
+    """load_map's GaussianMap (no nerfstudio model) renders as the trained UlflocModel does, on its eval
+    background, and without importing splatfacto or nerfstudio's trainer."""
     trainer, config_path, _ = trained
     loaded = load_map(config_path, device="cpu")
     test = loaded.split_outputs("test")
     trainer.pipeline.eval()
     with torch.no_grad():
-        a = trainer.pipeline.model.get_outputs_for_camera(test.cameras[:1])["rgb"]
-        b = loaded.model.get_outputs_for_camera(test.cameras[:1])["rgb"]
+        a = trainer.pipeline.model.get_outputs_for_camera(test.cameras[:1])
     trainer.pipeline.train()
+    view = opengl_c2w_to_viewmat(test.cameras[:1].camera_to_worlds)
+    render, alpha, _ = loaded.model.render(view, test.cameras[:1].get_intrinsics_matrices(), a["rgb"].shape[1], a["rgb"].shape[0])
+    b = (render[0, ..., :3] + (1 - alpha[0]) * loaded.model.background_color).clamp(0, 1)
     assert loaded.model.num_points == trainer.pipeline.model.num_points
-    assert torch.allclose(a, b, atol=1e-5)
+    assert torch.allclose(a["rgb"], b, atol=1e-5) and torch.allclose(a["depth"][alpha[0] > 0], render[0, ..., 3:][alpha[0] > 0], atol=1e-5)
     assert np.isclose(float(loaded.model.means.sum()), float(trainer.pipeline.model.means.sum()))
+    code = f"import sys; from ulfloc_ns.loading import load_map; load_map({str(config_path)!r}, 'cpu'); " \
+           "print([m for m in ('nerfstudio.models.splatfacto', 'nerfstudio.engine.trainer', 'torchvision') if m in sys.modules])"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip().splitlines()[-1] == "[]"
 
 
 def test_ns_train_can_build_landmarks_after_training(synthetic_root, tmp_path):

@@ -2,31 +2,76 @@
 
 nerfstudio's `eval_setup` resolves the checkpoint folder against the working directory and builds the
 whole pipeline, whose datamanager parses the dataset. This loader finds `nerfstudio_models/` beside
-config.yml and builds the model alone; the dataset is read only when a split is asked for, so a run
-folder can be moved to another machine and localize photos there. Every problem with the run's files
-is a `UserError` naming the file.
+config.yml and loads the Gaussians alone (`GaussianMap`); the dataset is read only when a split is
+asked for, so a run folder can be moved to another machine and localize photos there. config.yml is
+read without importing nerfstudio's trainer, pipeline and model modules (torchvision, torch's
+compiler: most of ns-localize's start-up): only our dataparser configs and paths become objects, the
+rest `ConfigNode`s of their fields. Every problem with the run's files is a `UserError` naming the file.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, Literal, Optional, Tuple
+from typing import TYPE_CHECKING, Any, Dict, Literal, Optional, Tuple, Union
 
 import numpy as np
 import torch
 import yaml
 from nerfstudio.data.dataparsers.base_dataparser import DataParser, DataparserOutputs
-from nerfstudio.data.scene_box import SceneBox
-from nerfstudio.engine.trainer import TrainerConfig
-from nerfstudio.pipelines.base_pipeline import VanillaPipeline
 
 from .common.errors import UserError
 from .common.geometry import SimilarityTransform
 from .dataparsers.base import UlflocDataParserConfig
 from .landmarks.io import Landmarks
-from .model import UlflocModel
+from .render.gaussians import PARAMS, GaussianMap, eval_background
+
+if TYPE_CHECKING:
+    from nerfstudio.pipelines.base_pipeline import VanillaPipeline
+
+    from .model import UlflocModel
+
+
+class ConfigNode:
+    """A config.yml object of a class that was not imported: its class name (`_class`) and fields."""
+
+    def __init__(self, cls: str, fields: Dict[str, Any]):
+        self._class = cls
+        self.__dict__.update(fields)
+
+    def __repr__(self) -> str:
+        return f"ConfigNode({self._class})"
+
+
+_BUILT = ("pathlib.", "ulfloc_ns.dataparsers.")
+"""Modules whose classes config.yml's objects are built as (cheap to import, and used)."""
+
+
+class _RunConfigLoader(yaml.Loader):
+    """yaml's full loader, except that objects, names and applied calls of modules outside `_BUILT`
+    are not imported."""
+
+
+def _object(loader: _RunConfigLoader, suffix: str, node: yaml.Node):
+    if suffix.startswith(_BUILT):
+        return loader.construct_python_object(suffix, node)
+    return ConfigNode(suffix, loader.construct_mapping(node, deep=True) if isinstance(node, yaml.MappingNode) else {})
+
+
+def _apply(loader: _RunConfigLoader, suffix: str, node: yaml.Node):
+    if suffix.startswith(_BUILT):
+        return loader.construct_python_object_apply(suffix, node)
+    return ConfigNode(suffix, {})  # nerfstudio's enums (the writer's event names): never read here
+
+
+def _name(loader: _RunConfigLoader, suffix: str, node: yaml.Node):
+    return loader.construct_python_name(suffix, node) if suffix.startswith(_BUILT) else suffix
+
+
+_RunConfigLoader.add_multi_constructor("tag:yaml.org,2002:python/object:", _object)
+_RunConfigLoader.add_multi_constructor("tag:yaml.org,2002:python/object/apply:", _apply)
+_RunConfigLoader.add_multi_constructor("tag:yaml.org,2002:python/name:", _name)
 
 
 @dataclass
@@ -36,8 +81,9 @@ class TrainedMap:
     the checkpoint, dataparser_transforms.json, landmarks.pt); landmarks, the query split and
     evaluation read the dataset."""
 
-    config: TrainerConfig
-    model: UlflocModel
+    config: Any
+    """nerfstudio's TrainerConfig in a training process; read from config.yml, `ConfigNode`s of its fields."""
+    model: Union["UlflocModel", GaussianMap]
     step: int
     checkpoint: Optional[Path]
     frame: Optional[SimilarityTransform]
@@ -48,7 +94,7 @@ class TrainedMap:
     _dataparser: Optional[DataParser] = None
 
     @classmethod
-    def from_pipeline(cls, config: TrainerConfig, pipeline: VanillaPipeline, step: int = 0,
+    def from_pipeline(cls, config: Any, pipeline: "VanillaPipeline", step: int = 0,
                       checkpoint: Optional[Path] = None) -> "TrainedMap":
         """A map still in a training process's memory."""
         outputs = pipeline.datamanager.train_dataparser_outputs
@@ -72,24 +118,31 @@ class TrainedMap:
         return self._outputs[split]
 
 
-def read_config(config_path: Path, data: Optional[Path] = None) -> TrainerConfig:
-    """A run's config.yml (with the dataset folder moved to `data`, if given)."""
+def read_config(config_path: Path, data: Optional[Path] = None) -> ConfigNode:
+    """A run's config.yml (with the dataset folder moved to `data`, if given), as `ConfigNode`s around
+    its dataparser's config."""
     config_path = Path(config_path)
     if not config_path.is_file():
         what = "a folder, not a run's config.yml" if config_path.is_dir() else "no such config file"
         raise UserError(f"{config_path}: {what} (ns-train writes it into the run folder)")
     try:
-        config = yaml.load(config_path.read_text(), Loader=yaml.Loader)
+        config = yaml.load(config_path.read_text(), Loader=_RunConfigLoader)
     except (yaml.YAMLError, UnicodeDecodeError, AttributeError, ImportError, TypeError) as e:
         raise UserError(f"{config_path}: not a nerfstudio config ({type(e).__name__}: {e})") from None
-    if not isinstance(config, TrainerConfig):
-        raise UserError(f"{config_path}: not a nerfstudio run config")
-    if not isinstance(config.pipeline.datamanager.dataparser, UlflocDataParserConfig):
-        raise UserError(f"{config_path}: trained with {type(config.pipeline.datamanager.dataparser).__name__}, which keeps "
-                        "neither image names nor the dataset's frame; train again with one of ulfloc's dataparsers")
+    try:
+        datamanager, model = config.pipeline.datamanager, config.pipeline.model
+        parser = datamanager.dataparser
+    except AttributeError:
+        raise UserError(f"{config_path}: not a nerfstudio run config") from None
+    if not isinstance(parser, UlflocDataParserConfig):
+        name = parser._class.rsplit(".", 1)[-1] if isinstance(parser, ConfigNode) else type(parser).__name__
+        raise UserError(f"{config_path}: trained with {name}, which keeps neither image names nor the dataset's "
+                        "frame; train again with one of ulfloc's dataparsers")
+    if not isinstance(model, ConfigNode):
+        raise UserError(f"{config_path}: not a nerfstudio run config (no model config)")
     if data is not None:
-        config.pipeline.datamanager.data = data
-        config.pipeline.datamanager.dataparser.data = data
+        datamanager.data = data
+        parser.data = data
     return config
 
 
@@ -150,24 +203,18 @@ def load_map(config_path: Path, device: Optional[str] = None, data: Optional[Pat
             raise KeyError("no Gaussians")
     except Exception as e:  # a truncated or foreign file: torch and pickle raise many types
         raise UserError(f"{ckpts[-1]}: cannot read the checkpoint ({type(e).__name__}: {e})") from None
-    # The model is built with a few placeholder Gaussians (no seed points, no kNN over a million means);
-    # loading the weights resizes them. A camera optimizer's table says how many training views there were.
-    cam = weights.get("camera_optimizer.pose_adjustment")
-    model_config = replace(config.pipeline.model, random_init=True, num_random=16)
-    model = model_config.setup(scene_box=SceneBox(aabb=torch.tensor([[-1.0, -1, -1], [1, 1, 1]])),
-                               num_train_data=len(cam) if cam is not None else 1, metadata={}, device=device,
-                               grad_scaler=None, seed_points=None)
-    model.to(device)
-    model.update_to_step(step)
+    model = config.pipeline.model
     try:
-        model.load_state_dict(weights, strict=True)
-    except RuntimeError as e:
-        raise UserError(f"{ckpts[-1]}: the checkpoint does not fit the run's model ({e})") from None
-    model.eval()
+        params = {k: weights[f"gauss_params.{k}"].float() for k in PARAMS}
+        gaussians = GaussianMap(params, getattr(model, "rasterize_mode", "classic"), getattr(model, "rasterizer", "auto"),
+                                eval_background(getattr(model, "background_color", "random")))
+    except (KeyError, RuntimeError, ValueError, TypeError) as e:
+        raise UserError(f"{ckpts[-1]}: the checkpoint does not fit the run's model ({type(e).__name__}: {e})") from None
+    gaussians = gaussians.to(device).eval()
     frame_file = config_path.parent / "dataparser_transforms.json"
     if frame_file.is_file():
-        return TrainedMap(config, model, step, ckpts[-1], SimilarityTransform(*_read_frame(frame_file)), frame_file)
-    tm = TrainedMap(config, model, step, ckpts[-1], None)  # no transform file in the run: the dataset says
+        return TrainedMap(config, gaussians, step, ckpts[-1], SimilarityTransform(*_read_frame(frame_file)), frame_file)
+    tm = TrainedMap(config, gaussians, step, ckpts[-1], None)  # no transform file in the run: the dataset says
     outputs = tm.train_outputs
     tm.frame = SimilarityTransform(outputs.dataparser_transform, outputs.dataparser_scale)
     return tm

@@ -2,8 +2,9 @@
 
 Departures from `SplatfactoModel` (nerfstudio 1.1.5), and why:
 - No hard-coded `.cuda()` (seed colours, intrinsics): the model trains and renders on the CPU too.
-- Rendering goes through `ulfloc_ns.render.rasterize`: gsplat's CUDA kernels on a GPU, our torch
-  rasterizer elsewhere (`rasterizer` field or `ULFLOC_RASTERIZER`).
+- Rendering goes through `ulfloc_ns.render.gaussians.render_gaussians`, as a loaded run's `GaussianMap`
+  does: gsplat's CUDA kernels on a GPU, our torch rasterizer elsewhere (`rasterizer` field or
+  `ULFLOC_RASTERIZER`).
 - LPIPS is optional (`use_lpips`, off): torchmetrics downloads AlexNet weights to build it, and neither
   users' offline machines nor ours can. Without it, eval reports lpips as NaN, never a fake 0.
 - Initial scales come from a torch kNN (no scikit-learn), seed colours from the dataparser's points.
@@ -26,11 +27,11 @@ from nerfstudio.models.splatfacto import (
     num_sh_bases,
     random_quat_tensor,
 )
-from nerfstudio.utils.colors import get_color
 from pytorch_msssim import SSIM
 from torch import Tensor
 
-from .render import Backend, rasterize
+from .render import Backend
+from .render.gaussians import eval_background, render_gaussians
 from .common.blocks import knn
 from .common.errors import UserError
 from .common.geometry import opengl_c2w_to_viewmat
@@ -99,9 +100,7 @@ class UlflocModel(SplatfactoModel):
         self.crop_box = None
         if self.config.use_bilateral_grid:
             raise UserError("--pipeline.model.use-bilateral-grid: ulfloc does not support the bilateral grid")
-        # Eval background of splatfacto when training on random backgrounds (viser's colour).
-        bg = self.config.background_color
-        self.background_color = torch.tensor([0.1490, 0.1647, 0.2157]) if bg == "random" else get_color(bg)
+        self.background_color = eval_background(self.config.background_color)
         self.strategy = DefaultStrategy(
             prune_opa=self.config.cull_alpha_thresh,
             grow_grad2d=self.config.densify_grad_thresh,
@@ -130,38 +129,9 @@ class UlflocModel(SplatfactoModel):
         render_mode: Literal["RGB", "RGB+ED"] = "RGB+ED",
         sh_degree: Optional[int] = None,
     ):
-        """Rasterizes all Gaussians (no background added).
-
-        Args:
-            viewmats: [C,4,4] OpenCV world-to-camera in the model's (nerfstudio) frame. Ks: [C,3,3].
-        Returns:
-            render [C,H,W,3 or 4] (RGB, then expected z-depth), alpha [C,H,W,1], meta.
-        """
-        colors = torch.cat([self.features_dc[:, None, :], self.features_rest], dim=1)
-        if self.config.sh_degree > 0:
-            sh = self.config.sh_degree if sh_degree is None else sh_degree
-        else:
-            colors, sh = torch.sigmoid(colors).squeeze(1), None
-        return rasterize(
-            means=self.means,
-            quats=self.quats,
-            scales=torch.exp(self.scales),
-            opacities=torch.sigmoid(self.opacities).squeeze(-1),
-            colors=colors,
-            viewmats=viewmats,
-            Ks=Ks,
-            width=width,
-            height=height,
-            packed=False,
-            near_plane=0.01,
-            far_plane=1e10,
-            render_mode=render_mode,
-            sh_degree=sh,
-            sparse_grad=False,
-            absgrad=self.strategy.absgrad,
-            rasterize_mode=self.config.rasterize_mode,
-            backend=self.config.rasterizer,
-        )
+        """`ulfloc_ns.render.gaussians.render_gaussians` of the model's Gaussians (see there)."""
+        return render_gaussians(self.gauss_params, viewmats, Ks, width, height, render_mode, sh_degree,
+                                self.config.rasterize_mode, self.config.rasterizer, self.strategy.absgrad)
 
     def get_outputs(self, camera: Cameras) -> Dict[str, Union[Tensor, None]]:
         if self.training:

@@ -16,7 +16,6 @@ import yaml
 from ulfloc_ns.common.errors import UserError
 from ulfloc_ns.common.poses import write_poses
 from ulfloc_ns.landmarks.io import Landmarks
-from ulfloc_ns.loading import read_config
 from ulfloc_ns.scripts.localize import Evaluate, Localize, entrypoint
 from ulfloc_ns.synthetic import SyntheticConfig, generate
 
@@ -94,7 +93,8 @@ def test_a_run_folder_alone_localizes_photos(localized, folder, folder_run, tmp_
     run = tmp_path / "portable"
     shutil.copytree(config.parent, run)
     shutil.copy(lm, run / "landmarks.pt")
-    moved = read_config(run / "config.yml", Path("/elsewhere/scene"))  # as ns-train writes it, data elsewhere
+    moved = yaml.load((run / "config.yml").read_text(), Loader=yaml.Loader)  # as ns-train writes it, data elsewhere
+    moved.pipeline.datamanager.data = moved.pipeline.datamanager.dataparser.data = Path("/elsewhere/scene")
     (run / "config.yml").write_text(yaml.dump(moved))
     out = tmp_path / "o"
     summary = Localize(run / "config.yml", out, queries=str(folder[0]), intrinsics=folder[1], device="cpu",

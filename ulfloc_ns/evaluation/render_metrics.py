@@ -8,6 +8,8 @@ import cv2
 import numpy as np
 import torch
 
+from ..common.geometry import opengl_c2w_to_viewmat
+
 
 def psnr(a: np.ndarray, b: np.ndarray) -> float:
     """PSNR in dB of two float images in [0,1]."""
@@ -16,15 +18,16 @@ def psnr(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def split_psnr(tm, split: Literal["train", "test"] = "test") -> float:
-    """Mean PSNR of the model's renders against the split's (undistorted) images, for a `TrainedMap`."""
+    """Mean PSNR of the model's renders (on its eval background) against the split's (undistorted)
+    images, for a `TrainedMap`."""
     outputs, model = tm.split_outputs(split), tm.model
-    was_training = model.training
-    model.eval()
     values = []
     for i, path in enumerate(outputs.image_filenames):
         gt = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
+        camera = outputs.cameras[i : i + 1].to(model.device)
         with torch.no_grad():
-            out = model.get_outputs_for_camera(outputs.cameras[i : i + 1].to(model.device))
-        values.append(psnr(out["rgb"].cpu().numpy(), gt))
-    model.train(was_training)
+            render, alpha, _ = model.render(opengl_c2w_to_viewmat(camera.camera_to_worlds), camera.get_intrinsics_matrices(),
+                                            gt.shape[1], gt.shape[0], "RGB")
+            rgb = (render[0] + (1 - alpha[0]) * model.background_color.to(model.device)).clamp(0, 1)
+        values.append(psnr(rgb.cpu().numpy(), gt))
     return float(np.mean(values))

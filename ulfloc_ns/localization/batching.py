@@ -93,7 +93,7 @@ class Batcher:
 
 
 class _BatchedRenderer:
-    """A map's `render` (UlflocModel.render) behind a Batcher: viewmats of concurrent calls with the same
+    """A map's `render` (`GaussianMap.render`) behind a Batcher: viewmats of concurrent calls with the same
     size, mode and SH degree go to the rasterizer as one batch of cameras. The batch's meta is not kept."""
 
     def __init__(self, model, max_batch: int, wait_s: float):

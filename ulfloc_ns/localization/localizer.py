@@ -80,7 +80,7 @@ class Localizer:
     def __init__(self, landmarks: Landmarks, extractor: Extractor, cfg: LocalizeConfig, model=None,
                  frame: Optional[SimilarityTransform] = None, pictures: Optional[Path] = None,
                  references: Optional[References] = None):
-        """`model` (an UlflocModel, or anything with its `render`) and `frame` (dataset -> model
+        """`model` (a `GaussianMap` or `UlflocModel`, or anything with their `render`) and `frame` (dataset -> model
         transform) are needed for refinement; `references` (the training views) for its last stage;
         `pictures` is a folder for per-query PNGs."""
         if landmarks.descriptors.shape[1] != extractor.dim:

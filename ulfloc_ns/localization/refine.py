@@ -81,7 +81,7 @@ def _render_key(view: torch.Tensor, K: torch.Tensor, W: int, H: int) -> bytes:
 class Refiner:
     def __init__(self, model, frame: SimilarityTransform, extractor: Extractor, cfg: RefineConfig,
                  references: Optional[References] = None):
-        """`model` renders the map like `UlflocModel.render` (model-frame OpenCV viewmats); `frame` maps
+        """`model` renders the map like `GaussianMap.render` (model-frame OpenCV viewmats); `frame` maps
         dataset poses and points to the model's frame; `references`, the training views with the stage's
         settings (`References.of_map(tm, cfg.references)`; None when it is off), enable the last stage."""
         self.model, self.frame, self.extractor, self.cfg = model, frame, extractor, cfg

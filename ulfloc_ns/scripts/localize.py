@@ -306,7 +306,7 @@ class Export:
         g = gaussians_in_dataset_frame(tm.model, tm.frame)
         written = {"splats": write_splat_ply(self.output_dir / "splat.ply", g)}
         lm = load_landmarks(self.landmarks or _default_landmarks(self.load_config), tm)
-        rgb = base_colors(g["features_dc"][lm.gaussian_ids.long().numpy()], tm.model.config.sh_degree > 0)
+        rgb = base_colors(g["features_dc"][lm.gaussian_ids.long().numpy()], tm.model.features_rest.shape[1] > 0)
         xyz = lm.xyz.double().numpy()
         write_landmarks_ply(self.output_dir / "landmarks.ply", xyz, rgb, lm.votes.numpy(), lm.views.numpy())
         stored = lm.info.get("train_cameras")
