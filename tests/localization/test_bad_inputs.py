@@ -2,6 +2,7 @@
 reason, the other queries still succeed, and no wrong pose is reported as a success."""
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -177,6 +178,15 @@ def test_map_file_errors(localized, tmp_path):
     (run / "dataparser_transforms.json").write_text(json.dumps(transforms))
     with pytest.raises(UserError, match="dataparser_transforms.json: the dataset's training poses are not the ones"):
         Localize(run / "config.yml", tmp_path / "o", device="cpu").main()
+    text = (config.parent / "config.yml").read_text()
+    foreign = re.sub(r"ulfloc_ns\.dataparsers\.posed_colmap\.PosedColmapDataParserConfig",
+                     "nerfstudio.data.dataparsers.nerfstudio_dataparser.NerfstudioDataParserConfig", text)
+    for content, error in ((foreign, "config.yml: trained with NerfstudioDataParserConfig, which keeps neither"),
+                           ("steps: 3\n", "config.yml: not a nerfstudio run config"),
+                           ("a: [1\n", "config.yml: not a nerfstudio config")):
+        (run / "config.yml").write_text(content)
+        with pytest.raises(UserError, match=error):
+            Localize(run / "config.yml", tmp_path / "o", device="cpu").main()
 
 
 def test_evaluate_errors(localized, tmp_path):
