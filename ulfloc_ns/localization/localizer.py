@@ -5,11 +5,15 @@ Per query: detect keypoints, match them to the landmarks, PnP (coarse); then ref
 views do not replace the pose). A pose is reported only when the evidence supports it:
 - coarse: at least `min_inliers` PnP inliers counted over distinct landmarks and distinct keypoints
   (many keypoints matched to one landmark count once), spread over at least `min_spread` of the image;
-  without render-and-match, which is the check below, also `min_inlier_ratio` of the matches as
-  inliers, or the reference views' PnP (`references.py`) `refine.references.min_inliers` inliers;
 - refinement: a render of the map at the pose must support it: a render-and-match round's PnP finds
   `refine.min_inliers` inliers and `refine.min_inlier_ratio` of the round's dense correspondences, or
-  `refine.min_inliers` of them agree with the coarse pose.
+  `refine.min_inliers` of them agree with the coarse pose;
+- confirmation: evidence of one kind can be a coincidence (repetitive facades turned upside down fit a
+  wrong pose with over half of a render's dense matches). Where fewer than `refine.unconfirmed_ratio`
+  of the render's correspondences fit the pose (without render-and-match: fewer than
+  `min_inlier_ratio` of the coarse matches are inliers), the reference views' PnP on points
+  triangulated in the training images (`references.py`) must find `refine.references.min_inliers`
+  inliers too.
 Otherwise the query fails with its reason (`QueryResult.failure_kind`); it never gets a made-up pose.
 """
 
@@ -35,7 +39,7 @@ from ..landmarks.io import Landmarks
 from .coarse import match_landmarks
 from .pnp import solve_pnp
 from .references import References
-from .refine import RefineConfig, Refiner
+from .refine import RefineConfig, Refiner, render_support
 from .run import WORKERS, localized
 
 
@@ -54,13 +58,13 @@ class LocalizeConfig:
     """Fewest coarse PnP inliers for a pose, counted over distinct landmarks and keypoints."""
     min_spread: float = 0.02
     """Smallest fraction of the image that the convex hull of the coarse inliers must cover."""
-    min_inlier_ratio: float = 0.1
+    min_inlier_ratio: float = 0.25
     """Without render-and-match (`refine.iters` 0), no render checks the coarse pose, which then needs
     this fraction of the keypoint-landmark matches as PnP inliers, or the reference views' PnP on points
     triangulated in the training images `refine.references.min_inliers` inliers. Photos of another scene
-    reach 1.7 to 8.5 % (34 to 175 inliers of 2,048, and pass the tests above) and at most 22 triangulated
-    points (0 to 4 inliers); the test queries of our maps 10.4 to 87 %, and 17 to 510 inliers of the
-    reference views' PnP (docs/benchmarks.md, sessions 17 and 18)."""
+    reach 1.7 to 8.5 % (34 to 175 inliers of 2,048, and pass the tests above), mirrored photos of
+    redkitchen 14 %, and neither finds 20 reference-view inliers; the test queries of our maps have 10.4
+    to 87 %, and the two without those inliers 61 and 63 % (docs/benchmarks.md, sessions 17, 18 and 24)."""
     refine: RefineConfig = field(default_factory=RefineConfig)
 
 
@@ -74,6 +78,27 @@ class Coarse:
     failure: Optional[Tuple[str, str]] = None  # (kind, why)
     raw: Optional[torch.Tensor] = None
     """The extractor's raw dense output over the query from its detection ([D,h,w], `Keypoints.raw`)."""
+
+
+def unconfirmed(cfg: LocalizeConfig, coarse: dict, stages: dict) -> Optional[Tuple[str, str]]:
+    """(failure kind, why) when a pose rests on evidence that could be a coincidence and the reference
+    views do not confirm it (the confirmation rule of the module docstring), None when it is supported.
+    `coarse` and `stages` are a query's stats (`QueryResult.stages`' coarse entry and the rest)."""
+    if "render_and_match" in stages:
+        fit, n = render_support(stages["render_and_match"]["rounds"])
+        if fit >= cfg.refine.unconfirmed_ratio * n:
+            return None
+        kind, why = "refinement", (f"render-and-match: {fit} of {n} dense correspondences fit the pose "
+                                   f"({100 * fit / n:.0f} % < {100 * cfg.refine.unconfirmed_ratio:g} %)")
+    else:
+        if coarse["inlier_ratio"] >= cfg.min_inlier_ratio:
+            return None
+        kind, why = "support", (f"coarse PnP: {coarse['inliers']} inliers are {100 * coarse['inlier_ratio']:.1f} % "
+                                f"of the matches < {100 * cfg.min_inlier_ratio:g} %, and no render-and-match checks the pose")
+    if "references" not in stages:
+        return kind, f"{why}, and no reference views confirm it"
+    found, needed = stages["references"].get("inliers", 0), cfg.refine.references.min_inliers
+    return None if found >= needed else (kind, f"{why}; the reference views' PnP finds {found} inliers (< {needed})")
 
 
 class Localizer:
@@ -131,21 +156,6 @@ class Localizer:
                                                         f"of the image < {100 * self.cfg.min_spread:g} %"))
         stats["inlier_ratio"] = res.num_inliers / len(qi)
         return Coarse(res.w2c, stats, inl, raw=kp.raw)
-
-    def _unsupported(self, coarse: dict, stages: dict) -> Optional[str]:
-        """Why a pose that no render checked (no render-and-match) lacks support, None when it has it:
-        the coarse PnP's inliers are `min_inlier_ratio` of the matches, or the reference views' PnP on
-        points triangulated in the training images finds `refine.references.min_inliers` inliers.
-        `coarse` and `stages` are the query's stats (`QueryResult.stages`' coarse entry and the rest)."""
-        rendered = self.refiner is not None and self.cfg.refine.iters > 0
-        if rendered or coarse["inlier_ratio"] >= self.cfg.min_inlier_ratio:
-            return None
-        why = (f"coarse PnP: {coarse['inliers']} inliers are {100 * coarse['inlier_ratio']:.1f} % of the matches "
-               f"< {100 * self.cfg.min_inlier_ratio:g} %, and no render-and-match checks the pose")
-        if "references" not in stages:
-            return why
-        found, needed = stages["references"].get("inliers", 0), self.cfg.refine.references.min_inliers
-        return None if found >= needed else f"{why}; the reference views' PnP finds {found} inliers (< {needed})"
 
     @classmethod
     def from_run(cls, config: Union[str, Path], landmarks: Optional[Union[str, Path]] = None,
@@ -247,9 +257,9 @@ class Localizer:
             if failure is not None:
                 out.failure_kind, out.failure = "refinement", failure
                 return
-        failure = self._unsupported(coarse.stats, out.stages)
+        failure = unconfirmed(self.cfg, coarse.stats, out.stages)
         if failure is not None:
-            out.failure_kind, out.failure = "support", failure
+            out.failure_kind, out.failure = failure
             return
         out.success, out.pose_w2c = True, pose
         if self.pictures is not None:

@@ -37,6 +37,15 @@ from .pnp import count_inliers, msac_cost, solve_pnp
 from .references import ReferenceConfig, References
 
 
+def render_support(rounds: List[dict]) -> Tuple[int, int]:
+    """(fitting, correspondences): how many of a render's dense correspondences fit the pose, from the
+    rounds' stats of `Refiner.render_and_match`: the last kept round's PnP inliers, or, when no round was
+    kept, the first round's matches agreeing with the coarse pose."""
+    kept = [r for r in rounds if r["accepted"]]
+    return (kept[-1]["inliers"], kept[-1]["correspondences"]) if kept else \
+        (rounds[0]["previous_pose_inliers"], rounds[0]["correspondences"])
+
+
 @dataclass
 class RefineConfig:
     iters: int = 1
@@ -60,6 +69,13 @@ class RefineConfig:
     min_inlier_ratio: float = 0.5
     """Smallest fraction of a round's correspondences that its pose must have as inliers: wrong poses had
     25 to 50 %, the rounds of our maps' test queries 68 to 100 %."""
+    unconfirmed_ratio: float = 0.8
+    """Fraction of the render's dense correspondences fitting the pose (the last kept round's PnP inliers,
+    or, when no round was kept, the first round's matches agreeing with the coarse pose) with which the
+    render supports the pose alone; under it the reference views' PnP must also find
+    `references.min_inliers` inliers. Upside-down photos of Strecha's repetitive facades reached 42 to
+    65 % (40 to 105 matches) with 5 to 14 reference-view inliers; the test queries of our maps have 71 to
+    100 %, and those under 80 % 59 to 125 reference-view inliers (docs/benchmarks.md, session 24)."""
     dense: DenseMatchConfig = field(default_factory=DenseMatchConfig)
     align: AlignConfig = field(default_factory=AlignConfig)
     """Direct alignment (after the render-and-match rounds)."""

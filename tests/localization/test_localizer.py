@@ -1,0 +1,47 @@
+"""The confirmation rule on the evidence of real queries (docs/benchmarks.md, session 24): where a render
+(or, without render-and-match, the coarse PnP) supports a pose only weakly, the reference views decide."""
+
+from ulfloc_ns.localization.localizer import LocalizeConfig, unconfirmed
+
+
+def rounds(accepted: bool, inliers: int, correspondences: int, agreeing: int) -> dict:
+    """The stats of one render-and-match round, as `Refiner.match_once` gives them."""
+    return {"rounds": [{"accepted": accepted, "inliers": inliers, "correspondences": correspondences,
+                        "previous_pose_inliers": agreeing}]}
+
+
+def references(inliers: int) -> dict:
+    return {"inliers": inliers, "replaced": inliers >= 20}
+
+
+COARSE = {"inliers": 1000, "inlier_ratio": 0.5}
+
+
+def test_weak_render_support_needs_the_reference_views():
+    cfg = LocalizeConfig()
+    # castle-P30's photo 0024 upside down: a round kept at a wrong pose (97 of 150 fit it), 9 reference inliers
+    upside_down = {"render_and_match": rounds(True, 97, 150, 95), "references": references(9)}
+    kind, why = unconfirmed(cfg, COARSE, upside_down)
+    assert kind == "refinement" and "97 of 150" in why and "finds 9 inliers (< 20)" in why
+    # no round kept, 40 of 95 matches agreeing with the coarse pose (castle's photo 0000 upside down)
+    kind, why = unconfirmed(cfg, COARSE, {"render_and_match": rounds(False, 43, 95, 40), "references": references(14)})
+    assert kind == "refinement" and "40 of 95" in why
+    # redkitchen's frame 780: 163 of 231 fit the render-and-match pose, and the reference views confirm it
+    assert unconfirmed(cfg, COARSE, {"render_and_match": rounds(True, 163, 231, 146), "references": references(60)}) is None
+    # redkitchen's frame 180: 572 of 578 fit; the reference views' 14 inliers are not needed
+    assert unconfirmed(cfg, COARSE, {"render_and_match": rounds(True, 572, 578, 557), "references": references(14)}) is None
+    # without the reference views (the paper's pipeline) a weak render fails
+    kind, why = unconfirmed(cfg, COARSE, {"render_and_match": rounds(True, 163, 231, 146)})
+    assert kind == "refinement" and "no reference views confirm it" in why
+
+
+def test_weak_coarse_support_needs_the_reference_views():
+    """Without render-and-match: a mirrored redkitchen photo (281 coarse inliers, 13.7 % of the matches,
+    12 triangulated points) fails; a true query at 61 % with 14 reference inliers, or at 10.4 % (castle)
+    with 185, passes."""
+    cfg = LocalizeConfig()
+    mirrored = {"inliers": 281, "inlier_ratio": 0.137}
+    kind, why = unconfirmed(cfg, mirrored, {"references": {"points": 12, "replaced": False}})
+    assert kind == "support" and "13.7 %" in why and "finds 0 inliers" in why
+    assert unconfirmed(cfg, {"inliers": 1243, "inlier_ratio": 0.607}, {"references": references(14)}) is None
+    assert unconfirmed(cfg, {"inliers": 213, "inlier_ratio": 0.104}, {"references": references(185)}) is None
