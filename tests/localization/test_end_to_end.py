@@ -209,9 +209,10 @@ def test_coarse_then_reference_view_refinement_alone(localized):
 def test_render_and_match_reuses_the_detection_grid(localized, long_edge, passes):
     """A 160x120 query is detected at the landmarks' 640-px long edge: at a working size of 640x480
     render-and-match reuses the detection's grid (one more network pass, for the render), at 320x256 it
-    runs the network on the resized query too."""
+    runs the network on the resized query too. (Without the reference views nothing would confirm a
+    render's weaker support: this test counts network passes, not evidence.)"""
     config_path, lm, _, _, _ = localized
-    cfg = LocalizeConfig(min_inliers=10, mutual=True, refine=RefineConfig(iters=1, long_edge=long_edge))
+    cfg = LocalizeConfig(min_inliers=10, mutual=True, refine=RefineConfig(iters=1, long_edge=long_edge, unconfirmed_ratio=0.0))
     cfg.refine.align.rounds = cfg.refine.references.views = 0
     tm = load_map(config_path, "cpu")
     loc = Localizer.from_map(tm, lm, cfg)
@@ -225,9 +226,10 @@ def test_render_and_match_reuses_the_detection_grid(localized, long_edge, passes
 
 def test_direct_alignment_shares_render_and_match_s_renders(localized):
     """With both stages at a 160-px long edge, render-and-match works at 160x128 (sides in multiples of 32)
-    and direct alignment at that size too, not the query's 160x120: the coarse pose is rendered once."""
+    and direct alignment at that size too, not the query's 160x120: the coarse pose is rendered once
+    (without the reference views, and so without their confirmation)."""
     config_path, lm, _, _, _ = localized
-    cfg = LocalizeConfig(min_inliers=10, mutual=True, refine=RefineConfig(iters=1, long_edge=160))
+    cfg = LocalizeConfig(min_inliers=10, mutual=True, refine=RefineConfig(iters=1, long_edge=160, unconfirmed_ratio=0.0))
     cfg.refine.align.long_edge, cfg.refine.align.rounds, cfg.refine.references.views = 160, 1, 0
     tm = load_map(config_path, "cpu")
     loc = Localizer.from_map(tm, lm, cfg)
@@ -242,9 +244,10 @@ def test_direct_alignment_shares_render_and_match_s_renders(localized):
 def test_direct_alignment_only_where_the_reference_views_keep_the_pose(localized):
     """Where the reference-view stage replaces render-and-match's pose, direct alignment is skipped (unless
     `align.when` is "always"); where it cannot (here: more inliers needed than there are points), alignment
-    runs, the stage runs again from the aligned pose, and the pose is the one refined without reference views."""
+    runs, the stage runs again from the aligned pose, and the pose is the one refined without reference views.
+    The render's support is taken alone here: with those inliers out of reach nothing could confirm it."""
     config_path, lm, _, _, _ = localized
-    cfg = LocalizeConfig(min_inliers=10, mutual=True, refine=RefineConfig(iters=1, long_edge=160))
+    cfg = LocalizeConfig(min_inliers=10, mutual=True, refine=RefineConfig(iters=1, long_edge=160, unconfirmed_ratio=0.0))
     cfg.refine.align.long_edge, cfg.refine.align.rounds = 160, 1
     tm = load_map(config_path, "cpu")
     query = split_queries(tm.split_outputs("test"))[0]
