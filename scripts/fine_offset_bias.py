@@ -18,7 +18,7 @@ import torch.nn.functional as F
 import tyro
 
 from ulfloc_ns.features import load_extractor
-from ulfloc_ns.common.queries import read_image
+from ulfloc_ns.common.images import read_image
 from ulfloc_ns.localization.dense import DenseMatchConfig, dense_matches
 
 

@@ -7,7 +7,7 @@ import pytest
 
 import ulfloc_ns
 from ulfloc_ns.common.geometry import pose_error
-from ulfloc_ns.common.queries import read_image
+from ulfloc_ns.common.images import read_image
 
 
 def test_localize_one_image_from_a_run(localized, synthetic_root):

@@ -9,29 +9,13 @@ from pathlib import Path
 from typing import Optional, Tuple
 
 import numpy as np
-from PIL import Image
 
 from .cameras import undistort
 from .errors import UserError
+from .images import read_image
 
 MIN_SIDE = 32
 """Smallest image side that can be localized (the extractors work on a 1/8 grid)."""
-
-
-def read_image(path: Path) -> np.ndarray:
-    """[H,W,3] uint8 RGB of an image file (decoded as nerfstudio decodes training images, with PIL).
-
-    Raises:
-        UserError naming the file when it is missing, not an image, or truncated.
-    """
-    try:
-        with Image.open(path) as im:
-            im.load()  # decodes everything: a truncated file raises here
-            return np.array(im.convert("RGB"))
-    except FileNotFoundError:
-        raise UserError(f"{path}: no such image") from None
-    except (OSError, ValueError, Image.DecompressionBombError) as e:
-        raise UserError(f"{path}: cannot read the image ({e})") from None
 
 
 @dataclass
@@ -83,7 +67,9 @@ class Query:
             raise UserError(f"{where}: expected [H,W,3] uint8 RGB pixels, got {image.dtype} of shape {image.shape}")
         H, W = image.shape[:2]
         if (W, H) != tuple(self.size):
-            raise UserError(f"{where}: the image is {W}x{H}, its intrinsics say {self.size[0]}x{self.size[1]}")
+            # Phone photos: intrinsics of the picture as displayed, turned by its EXIF tag, not as stored.
+            turned = " (images are read as stored, without their EXIF orientation)" if (H, W) == tuple(self.size) else ""
+            raise UserError(f"{where}: the image is {W}x{H}, its intrinsics say {self.size[0]}x{self.size[1]}{turned}")
         if min(W, H) < MIN_SIDE:
             raise UserError(f"{where}: {W}x{H} is too small to localize (sides of at least {MIN_SIDE} px)")
         return undistort(image, self.K, self.dist)

@@ -30,6 +30,7 @@ from PIL import Image
 
 from ..common.cameras import has_distortion, undistort, undistorted_intrinsics
 from ..common.errors import UserError
+from ..common.images import read_image
 
 
 class DatasetError(UserError):
@@ -165,8 +166,9 @@ class UlflocDataParser(DataParser):
         from .triangulate import triangulate_pairs
 
         # Keyed by what the seeds are made of: another split, pose or image must not reuse them (seeds
-        # triangulated from what are now query images would leak those views into the map).
-        sig = hashlib.sha1()
+        # triangulated from what are now query images would leak those views into the map), and by how
+        # they are made ("v2": images read as stored; v1 turned EXIF-tagged ones and made garbage seeds).
+        sig = hashlib.sha1(b"v2")
         for f in self.frames.train:
             st = f.image.stat()
             sig.update(f"{f.name} {st.st_size} {st.st_mtime_ns}".encode())
@@ -176,7 +178,7 @@ class UlflocDataParser(DataParser):
             z = np.load(cache)
             return z["xyz"], z["rgb"]
         prepared = [self.prepare(f) for f in self.frames.train]
-        images = [cv2.cvtColor(cv2.imread(str(p[0])), cv2.COLOR_BGR2RGB) for p in prepared]
+        images = [read_image(p[0]) for p in prepared]
         xyz, rgb = triangulate_pairs(images, [p[2] for p in prepared], [f.w2c for f in self.frames.train])
         CONSOLE.print(f"{self.config.data}: {len(xyz)} seed points triangulated from the training views")
         cache.parent.mkdir(parents=True, exist_ok=True)

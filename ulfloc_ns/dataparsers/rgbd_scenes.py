@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 import pycolmap
 
+from ..common.images import read_image
 from ..common.poses import read_pose_lines
 from .base import DatasetError, Frame, SceneFrames, UlflocDataParser, UlflocDataParserConfig, check_rotation
 from .posed_colmap import frames_from_reconstruction, read_name_list, split_by_list
@@ -66,9 +67,9 @@ def depth_seed_points(frames: List[Frame], depth_path, depth_K: np.ndarray, stri
     pts, cols = [], []
     for f in [f for f in frames if Path(depth_path(f)).is_file()][::stride]:
         d = cv2.imread(str(depth_path(f)), cv2.IMREAD_UNCHANGED)
-        img = cv2.imread(str(f.image))
-        if d is None or img is None:
+        if d is None:
             continue
+        img = read_image(f.image)
         ys, xs = np.mgrid[0 : d.shape[0] : pixel_stride, 0 : d.shape[1] : pixel_stride]
         z = d[ys, xs].astype(np.float64) / 1000.0
         ok = (z > 0) & (z < max_depth)
@@ -78,7 +79,7 @@ def depth_seed_points(frames: List[Frame], depth_path, depth_K: np.ndarray, stri
         pts.append(cam @ c2w[:3, :3].T + c2w[:3, 3])
         cx = np.clip((xs[ok] * img.shape[1] / d.shape[1]).astype(int), 0, img.shape[1] - 1)
         cy = np.clip((ys[ok] * img.shape[0] / d.shape[0]).astype(int), 0, img.shape[0] - 1)
-        cols.append(img[cy, cx, ::-1])
+        cols.append(img[cy, cx])
     if not pts:
         return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
     return np.concatenate(pts), np.concatenate(cols).astype(np.uint8)

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from typing import Literal
 
-import cv2
 import numpy as np
 import torch
 
 from ..common.geometry import opengl_c2w_to_viewmat
+from ..common.images import read_image
 
 
 def psnr(a: np.ndarray, b: np.ndarray) -> float:
@@ -23,7 +23,7 @@ def split_psnr(tm, split: Literal["train", "test"] = "test") -> float:
     outputs, model = tm.split_outputs(split), tm.model
     values = []
     for i, path in enumerate(outputs.image_filenames):
-        gt = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
+        gt = read_image(path).astype(np.float32) / 255.0
         camera = outputs.cameras[i : i + 1].to(model.device)
         with torch.no_grad():
             render, alpha, _ = model.render(opengl_c2w_to_viewmat(camera.camera_to_worlds), camera.get_intrinsics_matrices(),

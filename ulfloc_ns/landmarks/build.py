@@ -14,6 +14,7 @@ from torch import Tensor
 from ..features import Extractor, FeatureName, load_extractor
 from ..common.cameras import split_cameras
 from ..common.geometry import opengl_c2w_to_viewmat
+from ..common.images import read_image, read_mask
 from .fusion import consistency, fuse, fuse_observations, observations, smallest_axis
 from .io import Landmarks
 from .sampling import SamplingMethod, consensus_select, farthest_point_select, keypoint_votes, random_select
@@ -107,7 +108,7 @@ class RenderedViews:
         cams, model = self.outputs.cameras, self.tm.model
         masks = self.outputs.mask_filenames
         for i, path in enumerate(self.outputs.image_filenames):
-            img = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
+            img = read_image(path)
             image = torch.from_numpy(img).to(self.device).permute(2, 0, 1).float() / 255.0
             viewmat = opengl_c2w_to_viewmat(cams.camera_to_worlds[i : i + 1]).to(self.device)
             K = cams[i : i + 1].get_intrinsics_matrices().to(self.device)
@@ -116,7 +117,7 @@ class RenderedViews:
                 render, alpha, _ = model.render(viewmat, K, W, H, "RGB+ED")
             mask = None
             if masks is not None:
-                m = cv2.imread(str(masks[i]), cv2.IMREAD_GRAYSCALE)
+                m = read_mask(masks[i]).astype(np.uint8)
                 mask = torch.from_numpy(cv2.resize(m, (W, H), interpolation=cv2.INTER_NEAREST) > 0).to(self.device)
             yield View(viewmat[0], K[0], image, render[0, ..., 3], alpha[0, ..., 0], mask)
 
