@@ -309,7 +309,10 @@ def stage_throughput(b: Benchmark, res: Results, tm) -> None:
 
         def make():
             loc = Localizer.from_map(tm, b.out / "landmarks" / "kc-gwff.pt", cfg)
-            loc.localize(queries[0])  # warm-up
+            # Warm-up on every distinct query: the reference views' SIFT features are then cached for
+            # all runs alike (else the serial run, measured first, pays for filling the cache).
+            for q in queries[: len(base)]:
+                loc.localize(q)
             return loc
 
         loc = attempt(res, ("throughput", runs[0][0]), {"queries": len(queries)}, make)
