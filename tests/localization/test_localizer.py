@@ -30,6 +30,14 @@ def test_weak_render_support_needs_the_reference_views():
     assert unconfirmed(cfg, COARSE, {"render_and_match": rounds(True, 163, 231, 146), "references": references(60)}) is None
     # redkitchen's frame 180: 572 of 578 fit; the reference views' 14 inliers are not needed
     assert unconfirmed(cfg, COARSE, {"render_and_match": rounds(True, 572, 578, 557), "references": references(14)}) is None
+    # castle-P30's photo 0000 upside down (session 25): 65 of 112 fit, and the reference views' 24 inliers
+    # are at a pose turned by 161 degrees from it: that contradicts the render, it does not confirm it
+    turned = {"inliers": 24, "replaced": True, "moved": (5.46, 161.05)}
+    kind, why = unconfirmed(cfg, COARSE, {"render_and_match": rounds(True, 65, 112, 65), "references": turned})
+    assert kind == "refinement" and "turns it by 161 degrees (> 10)" in why
+    # redkitchen's frame 780 again, as measured then: 69 % fit, 60 inliers, the pose turned by 1.0 degree
+    kept = {"inliers": 60, "replaced": True, "moved": (0.029, 1.0)}
+    assert unconfirmed(cfg, COARSE, {"render_and_match": rounds(True, 160, 231, 146), "references": kept}) is None
     # without the reference views (the paper's pipeline) a weak render fails
     kind, why = unconfirmed(cfg, COARSE, {"render_and_match": rounds(True, 163, 231, 146)})
     assert kind == "refinement" and "no reference views confirm it" in why

@@ -13,7 +13,7 @@ views do not replace the pose). A pose is reported only when the evidence suppor
   of the render's correspondences fit the pose (without render-and-match: fewer than
   `min_inlier_ratio` of the coarse matches are inliers), the reference views' PnP on points
   triangulated in the training images (`references.py`) must find `refine.references.min_inliers`
-  inliers too.
+  inliers too, and keep the pose within `confirm_degrees` (a pose turned further is not confirmed).
 Otherwise the query fails with its reason (`QueryResult.failure_kind`); it never gets a made-up pose.
 """
 
@@ -65,6 +65,10 @@ class LocalizeConfig:
     reach 1.7 to 8.5 % (34 to 175 inliers of 2,048, and pass the tests above), mirrored photos of
     redkitchen 14 %, and neither finds 20 reference-view inliers; the test queries of our maps have 10.4
     to 87 %, and the two without those inliers 61 and 63 % (docs/benchmarks.md, sessions 17, 18 and 24)."""
+    confirm_degrees: float = 10.0
+    """The reference views confirm a weakly supported pose (above) only where their PnP keeps it within
+    this many degrees: the test queries of our maps were turned by at most 2.2 degrees, two upside-down
+    castle photos by 161 and 166 (docs/benchmarks.md, session 25)."""
     refine: RefineConfig = field(default_factory=RefineConfig)
 
 
@@ -98,7 +102,12 @@ def unconfirmed(cfg: LocalizeConfig, coarse: dict, stages: dict) -> Optional[Tup
     if "references" not in stages:
         return kind, f"{why}, and no reference views confirm it"
     found, needed = stages["references"].get("inliers", 0), cfg.refine.references.min_inliers
-    return None if found >= needed else (kind, f"{why}; the reference views' PnP finds {found} inliers (< {needed})")
+    if found < needed:
+        return kind, f"{why}; the reference views' PnP finds {found} inliers (< {needed})"
+    turn = stages["references"].get("moved", (0.0, 0.0))[1]
+    if turn > cfg.confirm_degrees:
+        return kind, f"{why}; the reference views' PnP turns it by {turn:.0f} degrees (> {cfg.confirm_degrees:g})"
+    return None
 
 
 class Localizer:
