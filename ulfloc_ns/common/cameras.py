@@ -170,3 +170,19 @@ def posed_reconstruction(cameras: Sequence[PosedCamera], ids: Optional[Sequence[
                                                         params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], camera_id=i))
         rec.add_image_with_trivial_frame(pycolmap.Image(name=c.name, camera_id=i, image_id=i), pycolmap.Rigid3d(c.w2c[:3]))
     return rec
+
+
+def turned(image: np.ndarray, K: np.ndarray, quarter: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """An [H,W,3] image turned counter-clockwise by `quarter` x 90 degrees (np.rot90), the pinhole K [3,3]
+    of the turned image, and R [3,3], the rotation of the turned camera's frame from the upright one's
+    (x' = R x, about the optical axis): a pose w2c of the turned camera is diag(R, 1) @ w2c upright."""
+    H, W = image.shape[:2]
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    q = quarter % 4
+    # pixel (u, v) goes to (v, W - u), (W - u, H - v), (H - v, u); the camera axes (x, y) with it
+    K_t, R = {0: ((fx, fy, cx, cy), ((1, 0), (0, 1))), 1: ((fy, fx, cy, W - cx), ((0, 1), (-1, 0))),
+              2: ((fx, fy, W - cx, H - cy), ((-1, 0), (0, -1))), 3: ((fy, fx, H - cy, cx), ((0, -1), (1, 0)))}[q]
+    Kq = np.array([[K_t[0], 0, K_t[2]], [0, K_t[1], K_t[3]], [0, 0, 1.0]])
+    Rq = np.eye(3)
+    Rq[:2, :2] = R
+    return np.ascontiguousarray(np.rot90(image, q)), Kq, Rq

@@ -14,13 +14,14 @@ views do not replace the pose). A pose is reported only when the evidence suppor
   `min_inlier_ratio` of the coarse matches are inliers), the reference views' PnP on points
   triangulated in the training images (`references.py`) must find `refine.references.min_inliers`
   inliers too, and keep the pose within `confirm_degrees` (a pose turned further is not confirmed).
-Otherwise the query fails with its reason (`QueryResult.failure_kind`); it never gets a made-up pose.
+Where the image as it is fails, it is tried turned by 90, 180 and 270 degrees (`turns`), under the same
+tests. Otherwise the query fails with its reason (`QueryResult.failure_kind`); it never gets a made-up pose.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Iterable, Iterator, Optional, Tuple, Union
 
@@ -28,7 +29,7 @@ import cv2
 import numpy as np
 import torch
 
-from ..common.cameras import Camera
+from ..common.cameras import Camera, turned
 from ..common.errors import UserError
 from ..common.geometry import SimilarityTransform
 from ..common.queries import Query
@@ -69,6 +70,15 @@ class LocalizeConfig:
     """The reference views confirm a weakly supported pose (above) only where their PnP keeps it within
     this many degrees: the test queries of our maps were turned by at most 2.2 degrees, two upside-down
     castle photos by 161 and 166 (docs/benchmarks.md, session 25)."""
+    turns: bool = True
+    """Where the image as it is gets no pose, try it turned by 90, 180 and 270 degrees (a camera held on
+    its side or upside down: XFeat is not rotation invariant). The turn whose coarse pose has the most
+    distinct inliers is refined and checked as the image was, if it stands out (`turn_margin`)."""
+    turn_margin: float = 2.0
+    """A turn goes on to refinement only with this many times the distinct coarse inliers of the image as
+    it is and of the other two turns: where none stands out, none is upright. The turn that makes a turned
+    photo upright had 5.6 to 15 times as many on Herz-Jesus x4 and 1.7 to 13 on castle-P30 x4 (1.7 was
+    given up), the best turns of mirrored photos 1.1 to 1.5 (docs/benchmarks.md, session 25)."""
     refine: RefineConfig = field(default_factory=RefineConfig)
 
 
@@ -82,6 +92,28 @@ class Coarse:
     failure: Optional[Tuple[str, str]] = None  # (kind, why)
     raw: Optional[torch.Tensor] = None
     """The extractor's raw dense output over the query from its detection ([D,h,w], `Keypoints.raw`)."""
+
+
+@dataclass
+class Attempt:
+    """One image's way through the stages: the pose (None on failure), the coarse pose, per-stage stats,
+    (failure kind, why) and the coarse inlier keypoints [N,2]."""
+
+    pose: Optional[np.ndarray]
+    coarse_pose: Optional[np.ndarray]
+    stages: dict
+    failure: Optional[Tuple[str, str]]
+    keypoints: np.ndarray
+
+    def unturned(self, R: np.ndarray, K: np.ndarray, K_turned: np.ndarray) -> "Attempt":
+        """The attempt of an image turned by `turned` (R, its K) in the upright camera's terms."""
+        T = np.eye(4)
+        T[:3, :3] = R.T
+        H = K @ R.T @ np.linalg.inv(K_turned)  # turned pixels -> upright pixels (a rotation about the axis)
+        xy = np.c_[self.keypoints, np.ones(len(self.keypoints))] @ H.T
+        return Attempt(None if self.pose is None else T @ self.pose,
+                       None if self.coarse_pose is None else T @ self.coarse_pose,
+                       self.stages, self.failure, xy[:, :2] / xy[:, 2:])
 
 
 def unconfirmed(cfg: LocalizeConfig, coarse: dict, stages: dict) -> Optional[Tuple[str, str]]:
@@ -245,7 +277,7 @@ class Localizer:
         yield from localized(self, queries, workers, read_ahead, streams, batch)
 
     def _localize(self, query: Query, out: QueryResult, watch: Stopwatch) -> None:
-        """Fills `out`, stopping at the first failure; `watch` times the steps."""
+        """Fills `out`; `watch` times the steps."""
         try:
             with watch("read"):
                 img, K = query.load()
@@ -253,27 +285,63 @@ class Localizer:
             out.failure, out.failure_kind = str(e), "input"
             return
         out.camera = [img.shape[1], img.shape[0], K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
-        image = torch.from_numpy(img).to(self.extractor.device).permute(2, 0, 1).float() / 255.0
-        coarse = self.coarse(image, K, watch)
-        out.stages["coarse"] = coarse.stats
-        if coarse.failure is not None:
-            out.failure_kind, out.failure = coarse.failure
+        found = self._attempt(img, K, watch)
+        if found.failure is not None and self.cfg.turns:
+            found = self._turned(img, K, found, watch)
+        out.stages, out.coarse_w2c = found.stages, found.coarse_pose
+        if found.failure is not None:
+            out.failure_kind, out.failure = found.failure
             return
-        out.coarse_w2c = pose = coarse.pose
-        if self.refiner is not None:
-            pose, stages, failure = self.refiner.refine(pose, image, img, K, watch, coarse.raw)
-            out.stages.update(stages)
-            if failure is not None:
-                out.failure_kind, out.failure = "refinement", failure
-                return
-        failure = unconfirmed(self.cfg, coarse.stats, out.stages)
-        if failure is not None:
-            out.failure_kind, out.failure = failure
-            return
-        out.success, out.pose_w2c = True, pose
+        out.success, out.pose_w2c = True, found.pose
         if self.pictures is not None:
             with watch("pictures"):
-                self.picture(out, img, K, coarse.keypoints)
+                self.picture(out, img, K, found.keypoints)
+
+    def _tensor(self, img: np.ndarray) -> torch.Tensor:
+        """[3,H,W] float in [0,1] on the extractor's device, of an [H,W,3] uint8 image."""
+        return torch.from_numpy(img).to(self.extractor.device).permute(2, 0, 1).float() / 255.0
+
+    def _attempt(self, img: np.ndarray, K: np.ndarray, watch: Stopwatch, coarse: Optional[Coarse] = None) -> Attempt:
+        """The stages for an undistorted image [H,W,3] uint8 with pinhole K, stopping at the first failure
+        (from `coarse` where its coarse stage has run)."""
+        image = self._tensor(img)
+        coarse = coarse or self.coarse(image, K, watch)
+        stages = {"coarse": coarse.stats}
+        if coarse.failure is not None:
+            return Attempt(None, None, stages, coarse.failure, coarse.keypoints)
+        pose = coarse.pose
+        if self.refiner is not None:
+            pose, refined, failure = self.refiner.refine(pose, image, img, K, watch, coarse.raw)
+            stages.update(refined)
+            if failure is not None:
+                return Attempt(None, coarse.pose, stages, ("refinement", failure), coarse.keypoints)
+        failure = unconfirmed(self.cfg, coarse.stats, stages)
+        return Attempt(pose if failure is None else None, coarse.pose, stages, failure, coarse.keypoints)
+
+    def _turned(self, img: np.ndarray, K: np.ndarray, upright: Attempt, watch: Stopwatch) -> Attempt:
+        """The image turned by 90, 180 and 270 degrees: the turn with the most distinct coarse inliers goes
+        through the stages where it has `turn_margin` times as many as its rivals. Its attempt (pose in the
+        upright camera's terms) where it succeeds, else the upright one's, with each turn's coarse stats
+        and what became of the chosen one."""
+        turns = []
+        for quarter in (1, 2, 3):
+            img_q, K_q, R = turned(img, K, quarter)
+            turns.append((quarter, img_q, K_q, R, self.coarse(self._tensor(img_q), K_q, watch)))
+        tried = {"coarse": {f"{90 * q}": c.stats for q, *_, c in turns}}
+        support = lambda stats: stats.get("distinct_inliers", stats.get("inliers", 0))  # noqa: E731
+        quarter, img_q, K_q, R, coarse = max(turns, key=lambda t: support(t[-1].stats))
+        rivals = [support(upright.stages["coarse"])] + [support(t[-1].stats) for t in turns if t[0] != quarter]
+        if coarse.failure is not None or support(coarse.stats) < self.cfg.turn_margin * max(rivals):
+            upright.stages["turns"] = {**tried, "chosen": None}
+            return replace(upright, failure=(upright.failure[0], f"{upright.failure[1]} (turned by 90, 180 or 270 "
+                                                                 "degrees: no coarse pose stands out)"))
+        found = self._attempt(img_q, K_q, watch, coarse).unturned(R, K, K_q)
+        if found.failure is None:
+            found.stages["turns"] = {**tried, "chosen": 90 * quarter, "upright": upright.stages}
+            return found
+        upright.stages["turns"] = {**tried, "chosen": 90 * quarter, "stages": found.stages}
+        return replace(upright, failure=(upright.failure[0], f"{upright.failure[1]} (turned by {90 * quarter} degrees: "
+                                                             f"{found.failure[1]})"))
 
     def picture(self, result: QueryResult, image: np.ndarray, K: np.ndarray, keypoints: np.ndarray) -> None:
         """The query beside the render at its final pose, with the coarse inliers, titled with the errors."""
