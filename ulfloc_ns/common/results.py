@@ -24,9 +24,10 @@ FAILURE_KINDS = {
     "coarse": "coarse PnP found too few inliers",
     "support": "the coarse inliers are too few distinct landmarks, lie in too small a part of the image, or "
                "(without render-and-match) are too small a fraction of the matches and the reference views' "
-               "PnP does not find the pose either",
+               "PnP does not find the pose either (or turns it further than confirm_degrees)",
     "refinement": "a render of the map at the pose does not support it, or too few of its dense matches fit "
-                  "the pose and the reference views' PnP does not find it either",
+                  "the pose and the reference views' PnP does not find it either (or turns it further than "
+                  "confirm_degrees)",
 }
 """What a failed query's `failure_kind` can be; summary.json counts failures by kind."""
 
