@@ -301,10 +301,11 @@ class Localizer:
         """[3,H,W] float in [0,1] on the extractor's device, of an [H,W,3] uint8 image."""
         return torch.from_numpy(img).to(self.extractor.device).permute(2, 0, 1).float() / 255.0
 
-    def _attempt(self, img: np.ndarray, K: np.ndarray, watch: Stopwatch, coarse: Optional[Coarse] = None) -> Attempt:
+    def _attempt(self, img: np.ndarray, K: np.ndarray, watch: Stopwatch,
+                 done: Optional[Tuple[torch.Tensor, Coarse]] = None) -> Attempt:
         """The stages for an undistorted image [H,W,3] uint8 with pinhole K, stopping at the first failure
-        (from `coarse` where its coarse stage has run)."""
-        image = self._tensor(img)
+        (from `done`, its tensor and coarse stage, where those have been made)."""
+        image, coarse = done if done is not None else (self._tensor(img), None)
         coarse = coarse or self.coarse(image, K, watch)
         stages = {"coarse": coarse.stats}
         if coarse.failure is not None:
@@ -326,16 +327,17 @@ class Localizer:
         turns = []
         for quarter in (1, 2, 3):
             img_q, K_q, R = turned(img, K, quarter)
-            turns.append((quarter, img_q, K_q, R, self.coarse(self._tensor(img_q), K_q, watch)))
+            image_q = self._tensor(img_q)
+            turns.append((quarter, img_q, image_q, K_q, R, self.coarse(image_q, K_q, watch)))
         tried = {"coarse": {f"{90 * q}": c.stats for q, *_, c in turns}}
         support = lambda stats: stats.get("distinct_inliers", stats.get("inliers", 0))  # noqa: E731
-        quarter, img_q, K_q, R, coarse = max(turns, key=lambda t: support(t[-1].stats))
+        quarter, img_q, image_q, K_q, R, coarse = max(turns, key=lambda t: support(t[-1].stats))
         rivals = [support(upright.stages["coarse"])] + [support(t[-1].stats) for t in turns if t[0] != quarter]
         if coarse.failure is not None or support(coarse.stats) < self.cfg.turn_margin * max(rivals):
             upright.stages["turns"] = {**tried, "chosen": None}
             return replace(upright, failure=(upright.failure[0], f"{upright.failure[1]} (turned by 90, 180 or 270 "
                                                                  "degrees: no coarse pose stands out)"))
-        found = self._attempt(img_q, K_q, watch, coarse).unturned(R, K, K_q)
+        found = self._attempt(img_q, K_q, watch, (image_q, coarse)).unturned(R, K, K_q)
         if found.failure is None:
             found.stages["turns"] = {**tried, "chosen": 90 * quarter, "upright": upright.stages}
             return found
