@@ -1,5 +1,5 @@
 """Image files are read as stored: an EXIF orientation tag does not turn the pixels (nerfstudio and COLMAP
-ignore it too, so the cameras describe the stored pixels)."""
+ignore it too, so the cameras describe the stored pixels); 16-bit grey images as their high byte."""
 
 from pathlib import Path
 
@@ -54,3 +54,16 @@ def test_intrinsics_of_the_turned_photo_are_explained(tmp_path):
         Query("phone.jpg", tagged, K, (40, 60)).load()
     image, _ = Query("phone.jpg", tagged, K[[1, 0, 2]][:, [1, 0, 2]], (60, 40)).load()
     assert image.shape == (40, 60, 3)
+
+
+def test_sixteen_bit_grey_is_read_as_its_high_byte(tmp_path):
+    """A mono camera's 16-bit PNG: PIL's conversion would clip it to white, nerfstudio's keep the low byte."""
+    grey = (np.arange(40 * 60).reshape(40, 60) * 27).astype(np.uint16)
+    path = tmp_path / "mono16.png"
+    assert cv2.imwrite(str(path), grey)
+    assert Image.open(path).mode.startswith("I")
+    image = read_image(path)
+    assert image.dtype == np.uint8 and image.shape == (40, 60, 3)
+    assert np.array_equal(image[..., 0], grey >> 8) and np.array_equal(image[..., 0], image[..., 2])
+    assert np.array_equal(image, cv2.imread(str(path))[..., ::-1])  # as OpenCV reads it
+    assert read_mask(path).sum() == grey.size - 1  # a mask: every value but 0 is True, those under 256 too

@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from PIL import Image
 
 from ulfloc_ns.dataparsers.base import DatasetError
 from ulfloc_ns.dataparsers.posed_colmap import PosedColmapDataParserConfig
@@ -62,6 +63,21 @@ def test_distorted_camera_is_undistorted_once_for_all_splits(synthetic_root, syn
     assert torch.equal(train.cameras.fx[0], test.cameras.fx[0]) and torch.equal(train.cameras.cx[0], test.cameras.cx[0])
     assert all(str(p).startswith(str(tmp_path / "cache")) for p in train.image_filenames + test.image_filenames)
     assert not torch.isclose(train.cameras.fx[0, 0], torch.tensor(K[0, 0], dtype=torch.float32))
+
+
+def test_sixteen_bit_grey_images_are_trained_on_their_high_byte(synthetic_root, tmp_path):
+    """nerfstudio reads a 16-bit grey image with `np.array(image, dtype="uint8")`, its low byte: such images
+    go through the cache as 8-bit PNGs, which it reads right."""
+    root = tmp_path / "mono16"
+    shutil.copytree(synthetic_root, root)
+    path = root / "images" / "frame_0001.png"
+    grey = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2GRAY).astype(np.uint16) * 257
+    assert cv2.imwrite(str(path), grey)
+    train = parse(root, "train", cache_dir=tmp_path / "cache")
+    cached = next(p for p in train.image_filenames if p.name.startswith("frame_0001"))
+    assert str(cached).startswith(str(tmp_path / "cache"))
+    assert np.array_equal(np.array(Image.open(cached), dtype="uint8"), grey >> 8)
+    assert all(not str(p).startswith(str(tmp_path / "cache")) for p in train.image_filenames if p != cached)
 
 
 def test_scene_without_points_gets_triangulated_seeds(synthetic_root, synthetic_scene, tmp_path):

@@ -3,12 +3,13 @@
 COLMAP's cameras, nerfstudio's training and the dataset's intrinsics all describe the pixels as stored. An
 EXIF orientation tag (phone photos) must not turn them: OpenCV's `imread` does by default, and a landmark
 set built on turned images puts every keypoint in the wrong place (cv2 turned a 60x40 tagged JPEG into
-40x60 pixels while nerfstudio trained on 60x40).
+40x60 pixels while nerfstudio trained on 60x40). 16-bit grey images are read as their high byte.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from PIL import Image
@@ -16,11 +17,24 @@ from PIL import Image
 from .errors import UserError
 
 
-def _read(path: Path, mode: str) -> np.ndarray:
+DEEP_GREY = ("I;16", "I;16B", "I;16L", "I;16N", "I")
+"""PIL's modes of 16-bit grey images (mono cameras): its `convert` clips every value over 255 to white, and
+nerfstudio's `np.array(image, dtype="uint8")` keeps the low byte; they are read as their high byte, as
+OpenCV reads them and as PIL reads 16-bit colour images."""
+
+
+def eight_bit_grey(im: Image.Image) -> Image.Image:
+    """An image of a `DEEP_GREY` mode as 8-bit grey (its high byte); other images as they are."""
+    if im.mode not in DEEP_GREY:
+        return im
+    return Image.fromarray((np.asarray(im, dtype=np.int64) >> 8).clip(0, 255).astype(np.uint8))
+
+
+def _read(path: Path, pixels: Callable[[Image.Image], np.ndarray]) -> np.ndarray:
     try:
         with Image.open(path) as im:
             im.load()  # decodes everything: a truncated file raises here
-            return np.array(im.convert(mode))
+            return pixels(im)
     except FileNotFoundError:
         raise UserError(f"{path}: no such image") from None
     except (OSError, ValueError, Image.DecompressionBombError) as e:
@@ -33,7 +47,7 @@ def read_image(path: Path) -> np.ndarray:
     Raises:
         UserError naming the file when it is missing, not an image, or truncated.
     """
-    return _read(path, "RGB")
+    return _read(path, lambda im: np.array(eight_bit_grey(im).convert("RGB")))
 
 
 def read_mask(path: Path) -> np.ndarray:
@@ -42,4 +56,4 @@ def read_mask(path: Path) -> np.ndarray:
     Raises:
         UserError naming the file when it is missing, not an image, or truncated.
     """
-    return _read(path, "L") > 0
+    return _read(path, lambda im: np.array(im.convert("L")) > 0)  # L clips 16-bit values: nonzero stays nonzero

@@ -30,7 +30,7 @@ from PIL import Image
 
 from ..common.cameras import has_distortion, undistort, undistorted_intrinsics
 from ..common.errors import UserError
-from ..common.images import read_image
+from ..common.images import DEEP_GREY, read_image
 
 
 class DatasetError(UserError):
@@ -73,17 +73,18 @@ def atomic_write_image(path: Path, image: np.ndarray) -> None:
     os.replace(tmp, path)
 
 
-def check_image(path: Path, width: int, height: int) -> None:
-    """The image file exists, is an image (its header decodes) and has the camera's size."""
+def check_image(path: Path, width: int, height: int) -> str:
+    """The image file exists, is an image (its header decodes) and has the camera's size; its PIL mode."""
     try:
         with Image.open(path) as im:
-            size = im.size
+            size, mode = im.size, im.mode
     except FileNotFoundError:
         raise DatasetError(f"{path}: no such image") from None
     except (OSError, ValueError, Image.DecompressionBombError) as e:
         raise DatasetError(f"{path}: cannot read the image ({e})") from None
     if size != (width, height):
         raise DatasetError(f"{path}: image is {size[0]}x{size[1]}, the intrinsics say {width}x{height}")
+    return mode
 
 
 @dataclass
@@ -137,11 +138,12 @@ class UlflocDataParser(DataParser):
         return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "ulfloc_ns" / key
 
     def prepare(self, frame: Frame) -> Tuple[Path, Optional[Path], np.ndarray, int, int]:
-        """The image (and mask) files the model sees, cached when undistorted or downscaled, and K, W, H."""
+        """The image (and mask) files the model sees, cached when undistorted, downscaled or 16-bit grey
+        (nerfstudio would train on its low byte), and K, W, H."""
         d = self.config.downscale_factor
         K, w, h = undistorted_intrinsics(frame.K, frame.dist, frame.width, frame.height, d)
-        if not has_distortion(frame.dist) and d == 1:
-            check_image(frame.image, frame.width, frame.height)
+        plain = not has_distortion(frame.dist) and d == 1
+        if plain and check_image(frame.image, frame.width, frame.height) not in DEEP_GREY:
             return frame.image, frame.mask, K, w, h
         sig = hashlib.sha1(np.concatenate([frame.K.ravel(), [] if frame.dist is None else frame.dist, [d]]).tobytes())
         folder = self.cache_root / f"d{d}-{sig.hexdigest()[:8]}"
@@ -153,6 +155,8 @@ class UlflocDataParser(DataParser):
             img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
             if img is None:
                 raise DatasetError(f"{src}: cannot read the image")
+            if img.dtype == np.uint16 and not nearest:
+                img = (img >> 8).astype(np.uint8)  # the high byte, as `read_image` (a mask keeps its values)
             atomic_write_image(dst, undistort(img, frame.K, frame.dist, d, nearest)[0])
         return out[0], out[1], K, w, h
 
