@@ -10,6 +10,7 @@ import ulfloc_ns
 from ulfloc_ns.common.cameras import turned
 from ulfloc_ns.common.geometry import pose_error
 from ulfloc_ns.common.images import read_image
+from ulfloc_ns.localization.pnp import MAX_ITERATIONS
 
 
 def test_a_turned_photo_gets_the_upright_pose_turned(localized, synthetic_root):
@@ -27,6 +28,11 @@ def test_a_turned_photo_gets_the_upright_pose_turned(localized, synthetic_root):
         result = loc.localize(img, camera, name=f"{name} turned {90 * quarter}")
         assert result.success, result.failure
         assert result.stages["turns"]["chosen"] == 360 - 90 * quarter  # turned back upright
+        # wrong turns fit only chance inliers and run all of RANSAC's iterations: the turns' cap, not the paper's
+        upright_stats = result.stages["turns"]["upright"]["coarse"]
+        wrong = [s for d, s in result.stages["turns"]["coarse"].items() if int(d) != 360 - 90 * quarter]
+        assert [s["iterations"] for s in wrong] == [loc.cfg.turn_iterations] * 2
+        assert upright_stats["iterations"] == MAX_ITERATIONS
         T = np.eye(4)
         T[:3, :3] = R
         # the turned camera's pose: the upright one's, turned about the optical axis

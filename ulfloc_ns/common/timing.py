@@ -1,4 +1,5 @@
-"""Seconds per named step of one query (read, extract, match, pnp, render, align), summed over repeats.
+"""Seconds per named step of one query (read, extract, match, pnp, render, align), summed over repeats and
+over threads (the turns' PnPs overlap the next turn's extraction: their steps can add up to more than the total).
 
 On a GPU, work is queued asynchronously: a step is charged for what it waits for, so the time of kernels
 shows up in the step that first needs their results (a `.cpu()` copy, a PnP). Totals are exact.
@@ -6,6 +7,7 @@ shows up in the step that first needs their results (a `.cpu()` copy, a PnP). To
 
 from __future__ import annotations
 
+import threading
 import time
 from contextlib import contextmanager
 from typing import Dict, Iterator
@@ -14,6 +16,7 @@ from typing import Dict, Iterator
 class Stopwatch:
     def __init__(self) -> None:
         self.seconds: Dict[str, float] = {}
+        self._lock = threading.Lock()
 
     @contextmanager
     def __call__(self, step: str) -> Iterator[None]:
@@ -21,4 +24,5 @@ class Stopwatch:
         try:
             yield
         finally:
-            self.seconds[step] = self.seconds.get(step, 0.0) + time.perf_counter() - t0
+            with self._lock:
+                self.seconds[step] = self.seconds.get(step, 0.0) + time.perf_counter() - t0

@@ -21,6 +21,7 @@ tests. Otherwise the query fails with its reason (`QueryResult.failure_kind`); i
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Iterable, Iterator, Optional, Tuple, Union
@@ -38,7 +39,7 @@ from ..common.timing import Stopwatch
 from ..features import Extractor
 from ..landmarks.io import Landmarks
 from .coarse import match_landmarks
-from .pnp import solve_pnp
+from .pnp import MAX_ITERATIONS, solve_pnp
 from .references import References
 from .refine import RefineConfig, Refiner, render_support
 from .run import WORKERS, localized
@@ -79,6 +80,11 @@ class LocalizeConfig:
     it is and of the other two turns: where none stands out, none is upright. The turn that makes a turned
     photo upright had 5.6 to 15 times as many on Herz-Jesus x4 and 1.7 to 13 on castle-P30 x4 (1.7 was
     given up), the best turns of mirrored photos 1.1 to 1.5 (docs/benchmarks.md, session 25)."""
+    turn_iterations: int = 20000
+    """RANSAC iterations (at most) of a turn's coarse PnP; the image as it is gets the paper's 100,000. A wrong
+    turn fits 2.3 to 6.6 % of its matches by chance and runs them all (1 s on a CPU core, three times for a
+    photo that gets no pose); 20,000 find a pose with 7 % inliers 999 times in 1,000, and the test queries
+    of our maps have 10 to 57 % (docs/benchmarks.md, session 26)."""
     refine: RefineConfig = field(default_factory=RefineConfig)
 
 
@@ -92,6 +98,18 @@ class Coarse:
     failure: Optional[Tuple[str, str]] = None  # (kind, why)
     raw: Optional[torch.Tensor] = None
     """The extractor's raw dense output over the query from its detection ([D,h,w], `Keypoints.raw`)."""
+
+
+@dataclass
+class Matched:
+    """The coarse stage's keypoint-landmark matches: pixels [N,2], landmark ids [N], stats, the image's
+    (H, W) and the extractor's raw dense output ([D,h,w]); no "matches" in stats: too few keypoints."""
+
+    p2d: np.ndarray
+    ids: np.ndarray
+    stats: dict
+    size: Tuple[int, int]
+    raw: Optional[torch.Tensor]
 
 
 @dataclass
@@ -159,6 +177,7 @@ class Localizer:
         self.lm_xyz = landmarks.xyz.double().numpy()
         self.lm_desc = landmarks.descriptors.to(extractor.device).float()
         self.long_edge = landmarks.info.get("long_edge")  # queries are detected at the map's resolution
+        self._pnp_pool = ThreadPoolExecutor(3, thread_name_prefix="turn-pnp")  # the three turns' PnPs
 
     @property
     def device(self) -> torch.device:
@@ -168,24 +187,35 @@ class Localizer:
     def coarse(self, image: torch.Tensor, K: np.ndarray, watch: Optional[Stopwatch] = None) -> Coarse:
         """Keypoints matched to landmarks, PnP, and the support test, for an image [3,H,W] in [0,1]."""
         watch = watch or Stopwatch()
+        return self._posed(self._matched(image, watch), K, watch)
+
+    def _matched(self, image: torch.Tensor, watch: Stopwatch) -> Matched:
+        """The coarse stage up to PnP: the image's [3,H,W] keypoints matched to landmarks."""
         with watch("extract"):
             kp = self.extractor.detect_resized(image, self.long_edge)
-        H, W = image.shape[-2:]
         stats = {"keypoints": len(kp.keypoints)}
-        none = np.zeros((0, 2))
         if len(kp.keypoints) < 4:
-            return Coarse(None, stats, none, ("keypoints", f"{len(kp.keypoints)} keypoints"))
+            return Matched(np.zeros((0, 2)), np.zeros(0, dtype=np.int64), stats, tuple(image.shape[-2:]), kp.raw)
         with watch("match"):
             qi, li = match_landmarks(kp.descriptors, self.lm_desc, self.cfg.match_threshold, self.cfg.mutual)
             p2d, ids = kp.keypoints[qi].double().cpu().numpy(), li.cpu().numpy()
         stats["matches"] = len(qi)
+        return Matched(p2d, ids, stats, tuple(image.shape[-2:]), kp.raw)
+
+    def _posed(self, m: Matched, K: np.ndarray, watch: Stopwatch, iterations: int = MAX_ITERATIONS) -> Coarse:
+        """The coarse stage from PnP on (at most `iterations` RANSAC iterations): the pose of matches `m` and
+        its support test (thread-safe: the turns are posed concurrently)."""
+        (H, W), stats, none = m.size, dict(m.stats), np.zeros((0, 2))
+        if "matches" not in stats:
+            return Coarse(None, stats, none, ("keypoints", f"{stats['keypoints']} keypoints"))
         with watch("pnp"):
-            res = solve_pnp(p2d, self.lm_xyz[ids], K, W, H, self.cfg.coarse_reproj * max(W, H) / 640)
-        stats["inliers"] = 0 if res is None else res.num_inliers
+            res = solve_pnp(m.p2d, self.lm_xyz[m.ids], K, W, H, self.cfg.coarse_reproj * max(W, H) / 640, iterations)
         if res is None:
-            return Coarse(None, stats, none, ("coarse", f"coarse PnP failed on {len(qi)} matches"))
-        inl = p2d[res.inliers]
-        distinct = min(len(np.unique(ids[res.inliers])), len(np.unique(np.round(inl, 1), axis=0)))
+            stats["inliers"] = 0
+            return Coarse(None, stats, none, ("coarse", f"coarse PnP failed on {len(m.ids)} matches"))
+        stats.update(inliers=res.num_inliers, iterations=res.iterations)
+        inl = m.p2d[res.inliers]
+        distinct = min(len(np.unique(m.ids[res.inliers])), len(np.unique(np.round(inl, 1), axis=0)))
         hull = cv2.contourArea(cv2.convexHull(inl.astype(np.float32))) if len(inl) >= 3 else 0.0
         stats.update(distinct_inliers=distinct, spread=hull / (W * H))
         if distinct < self.cfg.min_inliers:
@@ -195,8 +225,8 @@ class Localizer:
         if stats["spread"] < self.cfg.min_spread:
             return Coarse(None, stats, inl, ("support", f"coarse PnP: the inliers cover {100 * stats['spread']:.1f} % "
                                                         f"of the image < {100 * self.cfg.min_spread:g} %"))
-        stats["inlier_ratio"] = res.num_inliers / len(qi)
-        return Coarse(res.w2c, stats, inl, raw=kp.raw)
+        stats["inlier_ratio"] = res.num_inliers / len(m.ids)
+        return Coarse(res.w2c, stats, inl, raw=m.raw)
 
     @classmethod
     def from_run(cls, config: Union[str, Path], landmarks: Optional[Union[str, Path]] = None,
@@ -324,11 +354,16 @@ class Localizer:
         through the stages where it has `turn_margin` times as many as its rivals. Its attempt (pose in the
         upright camera's terms) where it succeeds, else the upright one's, with each turn's coarse stats
         and what became of the chosen one."""
-        turns = []
+        posing = []
         for quarter in (1, 2, 3):
             img_q, K_q, R = turned(img, K, quarter)
             image_q = self._tensor(img_q)
-            turns.append((quarter, img_q, image_q, K_q, R, self.coarse(image_q, K_q, watch)))
+            # A failing RANSAC runs all its iterations (about 1 s on a CPU core): a turn's PnP runs while the
+            # next turn is extracted and matched (poselib releases the GIL and is seeded: the same poses).
+            matched = self._matched(image_q, watch)
+            posing.append((quarter, img_q, image_q, K_q, R,
+                           self._pnp_pool.submit(self._posed, matched, K_q, watch, self.cfg.turn_iterations)))
+        turns = [(*t[:-1], t[-1].result()) for t in posing]
         tried = {"coarse": {f"{90 * q}": c.stats for q, *_, c in turns}}
         support = lambda stats: stats.get("distinct_inliers", stats.get("inliers", 0))  # noqa: E731
         quarter, img_q, image_q, K_q, R, coarse = max(turns, key=lambda t: support(t[-1].stats))

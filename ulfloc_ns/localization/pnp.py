@@ -8,16 +8,20 @@ from typing import Optional
 import numpy as np
 import poselib
 
+MAX_ITERATIONS = 100000
+"""RANSAC iterations at most (the paper's coarse PnP): a query with 5 % inliers finds its pose 99.999 % of the time."""
+
 
 @dataclass
 class PnPResult:
     w2c: np.ndarray  # [4,4]
     inliers: np.ndarray  # [N] bool
     num_inliers: int
+    iterations: int  # RANSAC's
 
 
 def solve_pnp(p2d: np.ndarray, p3d: np.ndarray, K: np.ndarray, width: int, height: int, max_reproj: float,
-              max_iterations: int = 100000, min_iterations: int = 1000, success_prob: float = 0.99999) -> Optional[PnPResult]:
+              max_iterations: int = MAX_ITERATIONS, min_iterations: int = 1000, success_prob: float = 0.99999) -> Optional[PnPResult]:
     """Absolute pose from [N,2] pixels and [N,3] points; None when there are fewer than 4 or RANSAC fails."""
     if len(p2d) < 4:
         return None
@@ -31,7 +35,7 @@ def solve_pnp(p2d: np.ndarray, p3d: np.ndarray, K: np.ndarray, width: int, heigh
         return None
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = pose.R, pose.t
-    return PnPResult(T, inliers, int(inliers.sum()))
+    return PnPResult(T, inliers, int(inliers.sum()), int(info["iterations"]))
 
 
 def reprojection_errors(w2c: np.ndarray, p2d: np.ndarray, p3d: np.ndarray, K: np.ndarray) -> np.ndarray:
