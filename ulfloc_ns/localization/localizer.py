@@ -78,8 +78,9 @@ class LocalizeConfig:
     turn_margin: float = 2.0
     """A turn goes on to refinement only with this many times the distinct coarse inliers of the image as
     it is and of the other two turns: where none stands out, none is upright. The turn that makes a turned
-    photo upright had 5.6 to 15 times as many on Herz-Jesus x4 and 1.7 to 13 on castle-P30 x4 (1.7 was
-    given up), the best turns of mirrored photos 1.1 to 1.5 (docs/benchmarks.md, session 25)."""
+    photo upright had 5.6 to 15 times as many on Herz-Jesus x4 and 1.7 to 13 on castle-P30 x4, the best
+    turns of mirrored photos 1.1 to 1.5 (docs/benchmarks.md, session 25); with `turn_iterations` the wrong
+    turns fit fewer by chance, and castle's 1.7 became 2.0, just enough (session 26)."""
     turn_iterations: int = 20000
     """RANSAC iterations (at most) of a turn's coarse PnP; the image as it is gets the paper's 100,000. A wrong
     turn fits 2.3 to 6.6 % of its matches by chance and runs them all (1 s on a CPU core, three times for a
