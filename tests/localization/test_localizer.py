@@ -1,7 +1,10 @@
 """The confirmation rule on the evidence of real queries (docs/benchmarks.md, session 24): where a render
-(or, without render-and-match, the coarse PnP) supports a pose only weakly, the reference views decide."""
+(or, without render-and-match, the coarse PnP) supports a pose only weakly, the reference views decide; and
+the focal-length test (session 26)."""
 
-from ulfloc_ns.localization.localizer import LocalizeConfig, unconfirmed
+import numpy as np
+
+from ulfloc_ns.localization.localizer import LocalizeConfig, unconfirmed, wrong_focal
 
 
 def rounds(accepted: bool, inliers: int, correspondences: int, agreeing: int) -> dict:
@@ -53,3 +56,19 @@ def test_weak_coarse_support_needs_the_reference_views():
     assert kind == "support" and "13.7 %" in why and "finds 0 inliers" in why
     assert unconfirmed(cfg, {"inliers": 1243, "inlier_ratio": 0.607}, {"references": references(14)}) is None
     assert unconfirmed(cfg, {"inliers": 213, "inlier_ratio": 0.104}, {"references": references(185)}) is None
+
+
+def test_a_wrong_focal_length_fails_the_query():
+    """redkitchen's test photos (session 26): with the right focal length the reference views' points fit
+    it within 1.5 % and barely better; given 0.9 times it, they fit 1.10 to 1.12 times the given one at 1.8
+    to 10.6 times lower cost. The synthetic room's flat walls fit 6 to 16 % off at 1.04 to 1.36 times."""
+    cfg = LocalizeConfig()
+    K = np.diag([131.25, 131.25, 1.0])
+    refs = lambda ratio, gain, points: {"references": {"focal_ratio": ratio, "focal_gain": gain, "points": points}}  # noqa: E731
+    assert wrong_focal(cfg, refs(1.015, 1.17, 20), K) is None
+    assert wrong_focal(cfg, refs(0.989, 1.0, 137), K) is None
+    kind, why = wrong_focal(cfg, refs(1.096, 1.84, 99), K)
+    assert kind == "intrinsics" and "99 points fit a focal length 1.096 times the camera's (143.9 px, not 131.2; 1.8x lower cost)" in why
+    assert wrong_focal(cfg, refs(1.060, 1.36, 48), K) is None  # a flat wall: the fit drifts, the cost barely drops
+    assert wrong_focal(cfg, {"references": {"points": 10}}, K) is None  # too few points: no fit, no test
+    assert wrong_focal(cfg, {}, K) is None  # no reference views (the paper's pipeline): no test

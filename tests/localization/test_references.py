@@ -126,3 +126,19 @@ def test_sift_keypoints_follow_the_image_at_any_working_size():
         shift = xb[ib] - xa[ia]
         assert len(ia) > 50
         assert np.allclose(np.median(shift, axis=0), [5.0, 0.0], atol=0.05), (long_edge, np.median(shift, axis=0))
+
+
+def test_the_query_focal_length_is_refitted_on_the_points():
+    """A wrong focal length in the query's camera: the points triangulated in the training views (which
+    do not use it) fit the true one."""
+    gt, views, _ = scene(np.random.default_rng(3))
+    start = nudge(gt, 0.5, [0.02, -0.01, 0.03])
+    _, stats = solve(start, K, W, H, views, ReferenceConfig())
+    assert abs(stats["focal_ratio"] - 1.0) < 0.002 and stats["focal_gain"] < 1.01
+    for scale in (0.85, 1.2):
+        wrong = K.copy()
+        wrong[0, 0] *= scale
+        wrong[1, 1] *= scale
+        _, stats = solve(start, wrong, W, H, views, ReferenceConfig())
+        assert abs(stats["focal_ratio"] * scale - 1.0) < 0.01, (scale, stats["focal_ratio"])
+        assert stats["focal_gain"] > 2.0, stats["focal_gain"]

@@ -8,6 +8,8 @@ views do not replace the pose). A pose is reported only when the evidence suppor
 - refinement: a render of the map at the pose must support it: a render-and-match round's PnP finds
   `refine.min_inliers` inliers and `refine.min_inlier_ratio` of the round's dense correspondences, or
   `refine.min_inliers` of them agree with the coarse pose;
+- intrinsics: the reference views' points (below) fit the query's focal length within
+  `refine.references.focal_tolerance` (a wrong focal length renders like a wrong distance);
 - confirmation: evidence of one kind can be a coincidence (repetitive facades turned upside down fit a
   wrong pose with over half of a render's dense matches). Where fewer than `refine.unconfirmed_ratio`
   of the render's correspondences fit the pose (without render-and-match: fewer than
@@ -159,6 +161,20 @@ def unconfirmed(cfg: LocalizeConfig, coarse: dict, stages: dict) -> Optional[Tup
     if turn > cfg.confirm_degrees:
         return kind, f"{why}; the reference views' PnP turns it by {turn:.0f} degrees (> {cfg.confirm_degrees:g})"
     return None
+
+
+def wrong_focal(cfg: LocalizeConfig, stages: dict, K: np.ndarray) -> Optional[Tuple[str, str]]:
+    """("intrinsics", why) when the reference views' points fit a focal length further from K's [3,3] than
+    `refine.references.focal_tolerance`, `focal_gain` times better: the render at a wrong focal length looks
+    like the photo from a wrong distance, so nothing else refutes the pose. None otherwise, and where no
+    reference views ran."""
+    refs, rcfg = stages.get("references", {}), cfg.refine.references
+    ratio, gain = refs.get("focal_ratio"), refs.get("focal_gain", 0.0)
+    if ratio is None or rcfg.focal_tolerance <= 0 or abs(ratio - 1.0) <= rcfg.focal_tolerance or gain < rcfg.focal_gain:
+        return None
+    return "intrinsics", (f"the reference views' {refs['points']} points fit a focal length {ratio:.3f} times the "
+                          f"camera's ({ratio * K[0, 0]:.1f} px, not {K[0, 0]:.1f}; {gain:.1f}x lower cost): check "
+                          "the query's intrinsics")
 
 
 class Localizer:
@@ -347,7 +363,7 @@ class Localizer:
             stages.update(refined)
             if failure is not None:
                 return Attempt(None, coarse.pose, stages, ("refinement", failure), coarse.keypoints)
-        failure = unconfirmed(self.cfg, coarse.stats, stages)
+        failure = wrong_focal(self.cfg, stages, K) or unconfirmed(self.cfg, coarse.stats, stages)
         return Attempt(pose if failure is None else None, coarse.pose, stages, failure, coarse.keypoints)
 
     def _turned(self, img: np.ndarray, K: np.ndarray, upright: Attempt, watch: Stopwatch) -> Attempt:

@@ -27,6 +27,7 @@ from typing import List, Optional, Sequence, Tuple, Union
 
 import cv2
 import numpy as np
+import pycolmap
 import torch
 
 from ..common.blocks import ColumnArgmax, similarity_blocks
@@ -60,6 +61,18 @@ class ReferenceConfig:
     """Every `holdout`-th triangulated point only judges the first PnP (the convergence rule)."""
     cache_views: int = 64
     """Training views whose features are kept in memory (least recently used go first)."""
+    focal_tolerance: float = 0.05
+    """The query's focal length is refitted with the pose on the triangulated points (they come from the
+    training images alone); a fit more than this fraction away from the given one, that also lowers the
+    points' cost `focal_gain` times, fails the query (kind `intrinsics`). With the right focal length the
+    fits stayed within 1.5 % on four real maps; given one 10 % off, they were 9.6 to 12 % off, and the
+    poses (all reported before this test) 2.6-4.0 m wrong on castle-P30, 1.2-1.6 m on Herz-Jesus
+    (docs/benchmarks.md, session 26). 0: no test."""
+    focal_gain: float = 1.5
+    """How many times lower the points' MSAC cost must be with the fitted focal length: on a flat wall seen
+    square-on, focal length and distance trade off and the fit drifts (the synthetic room's walls: 6 to 16 %
+    off at 1.04 to 1.36 times lower cost, with the right focal length); a focal length 10 % off gave 1.25 to
+    10.6 times on the real maps (3 of castle's 16 photos under 1.5, still reported 3.2 m wrong)."""
 
 
 def sift(image: np.ndarray, long_edge: int, n: int) -> Tuple[np.ndarray, torch.Tensor]:
@@ -272,10 +285,37 @@ def solve(pose: np.ndarray, K: np.ndarray, W: int, H: int, views: ViewMatches, c
     stats["holdout_cost"] = [judged(first.w2c), judged(pose)]
     if stats["holdout_cost"][0] >= stats["holdout_cost"][1]:
         stats["stopped"] = "undone: the held-out points fit the new pose no better"
-        return pose, stats
-    full = solve_pnp(p2d, p3d, K, W, H, thr)
-    if full is not None and judged(full.w2c) < stats["holdout_cost"][1]:
-        stats.update(inliers=full.num_inliers, stopped="converged", replaced=True)
-        return full.w2c, stats
-    stats.update(stopped="converged (held-out points left out)", replaced=True)
-    return first.w2c, stats
+    else:
+        full = solve_pnp(p2d, p3d, K, W, H, thr)
+        if full is not None and judged(full.w2c) < stats["holdout_cost"][1]:
+            stats.update(inliers=full.num_inliers, stopped="converged", replaced=True)
+            pose = full.w2c
+        else:
+            stats.update(stopped="converged (held-out points left out)", replaced=True)
+            pose = first.w2c
+    fit = focal_fit(pose, p2d, p3d, K, W, H, thr)
+    if fit is not None:
+        stats["focal_ratio"], stats["focal_gain"] = fit
+    return pose, stats
+
+
+def focal_fit(w2c: np.ndarray, p2d: np.ndarray, p3d: np.ndarray, K: np.ndarray, W: int, H: int, thr: float
+              ) -> Optional[Tuple[float, float]]:
+    """The focal length that [N,2] pixels of points [N,3] fit best, refined with the pose w2c [4,4] (COLMAP's
+    robust refinement, loss scale `thr` px), over the one in K [3,3]; and how many times lower the points'
+    MSAC cost is with it than with K's (the pose refined either way). None where a refinement fails."""
+    costs, ratio = [], 1.0
+    for free in (False, True):
+        camera = pycolmap.Camera(model="PINHOLE", width=W, height=H, params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+        options = pycolmap.AbsolutePoseRefinementOptions()
+        options.refine_focal_length, options.loss_function_scale = free, thr
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(w2c[:3, :3]), w2c[:3, 3])
+        fit = pycolmap.refine_absolute_pose(pose, p2d, p3d, np.ones(len(p2d), bool), camera, options)
+        if fit is None:
+            return None
+        T, K_fit = np.eye(4), K.copy()
+        T[:3] = fit["cam_from_world"].matrix()
+        K_fit[0, 0], K_fit[1, 1] = camera.params[0], camera.params[1]
+        costs.append(msac_cost(T, p2d, p3d, K_fit, thr))
+        ratio = float(camera.params[0] / K[0, 0])
+    return ratio, costs[0] / max(costs[1], 1e-12)
