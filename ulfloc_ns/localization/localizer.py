@@ -8,8 +8,9 @@ views do not replace the pose). A pose is reported only when the evidence suppor
 - refinement: a render of the map at the pose must support it: a render-and-match round's PnP finds
   `refine.min_inliers` inliers and `refine.min_inlier_ratio` of the round's dense correspondences, or
   `refine.min_inliers` of them agree with the coarse pose;
-- intrinsics: the reference views' points (below) fit the query's focal length within
-  `refine.references.focal_tolerance` (a wrong focal length renders like a wrong distance);
+- intrinsics: the reference views' points (below) do not fit a focal length further than
+  `refine.references.focal_tolerance` from the query's, `focal_gain` times better (a wrong focal length
+  renders like a wrong distance);
 - confirmation: evidence of one kind can be a coincidence (repetitive facades turned upside down fit a
   wrong pose with over half of a render's dense matches). Where fewer than `refine.unconfirmed_ratio`
   of the render's correspondences fit the pose (without render-and-match: fewer than
