@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+import torch
 from PIL import Image
 
 from .errors import UserError
@@ -57,3 +58,8 @@ def read_mask(path: Path) -> np.ndarray:
         UserError naming the file when it is missing, not an image, or truncated.
     """
     return _read(path, lambda im: np.array(im.convert("L")) > 0)  # L clips 16-bit values: nonzero stays nonzero
+
+
+def image_tensor(image: np.ndarray, device: str | torch.device) -> torch.Tensor:
+    """[3,H,W] float in [0,1] on `device`, of an [H,W,3] uint8 image (as `read_image` gives)."""
+    return torch.from_numpy(image).to(device).permute(2, 0, 1).float() / 255.0

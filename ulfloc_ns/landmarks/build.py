@@ -14,7 +14,7 @@ from torch import Tensor
 from ..features import Extractor, FeatureName, load_extractor
 from ..common.cameras import split_cameras
 from ..common.geometry import opengl_c2w_to_viewmat
-from ..common.images import read_image, read_mask
+from ..common.images import image_tensor, read_image, read_mask
 from .fusion import consistency, fuse, fuse_observations, observations, smallest_axis
 from .io import Landmarks
 from .sampling import SamplingMethod, consensus_select, farthest_point_select, keypoint_votes, random_select
@@ -109,7 +109,7 @@ class RenderedViews:
         masks = self.outputs.mask_filenames
         for i, path in enumerate(self.outputs.image_filenames):
             img = read_image(path)
-            image = torch.from_numpy(img).to(self.device).permute(2, 0, 1).float() / 255.0
+            image = image_tensor(img, self.device)
             viewmat = opengl_c2w_to_viewmat(cams.camera_to_worlds[i : i + 1]).to(self.device)
             K = cams[i : i + 1].get_intrinsics_matrices().to(self.device)
             H, W = img.shape[:2]

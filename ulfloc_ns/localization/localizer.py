@@ -36,6 +36,7 @@ import torch
 from ..common.cameras import Camera, turned
 from ..common.errors import UserError
 from ..common.geometry import SimilarityTransform
+from ..common.images import image_tensor
 from ..common.queries import Query
 from ..common.results import QueryResult
 from ..common.timing import Stopwatch
@@ -345,15 +346,11 @@ class Localizer:
             with watch("pictures"):
                 self.picture(out, img, K, found.keypoints)
 
-    def _tensor(self, img: np.ndarray) -> torch.Tensor:
-        """[3,H,W] float in [0,1] on the extractor's device, of an [H,W,3] uint8 image."""
-        return torch.from_numpy(img).to(self.extractor.device).permute(2, 0, 1).float() / 255.0
-
     def _attempt(self, img: np.ndarray, K: np.ndarray, watch: Stopwatch,
                  done: Optional[Tuple[torch.Tensor, Coarse]] = None) -> Attempt:
         """The stages for an undistorted image [H,W,3] uint8 with pinhole K, stopping at the first failure
         (from `done`, its tensor and coarse stage, where those have been made)."""
-        image, coarse = done if done is not None else (self._tensor(img), None)
+        image, coarse = done if done is not None else (image_tensor(img, self.extractor.device), None)
         coarse = coarse or self.coarse(image, K, watch)
         stages = {"coarse": coarse.stats}
         if coarse.failure is not None:
@@ -375,7 +372,7 @@ class Localizer:
         posing = []
         for quarter in (1, 2, 3):
             img_q, K_q, R = turned(img, K, quarter)
-            image_q = self._tensor(img_q)
+            image_q = image_tensor(img_q, self.extractor.device)
             # A failing RANSAC runs all its iterations (about 1 s on a CPU core): a turn's PnP runs while the
             # next turn is extracted and matched (poselib releases the GIL and is seeded: the same poses).
             matched = self._matched(image_q, watch)
