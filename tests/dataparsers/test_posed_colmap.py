@@ -10,8 +10,12 @@ import pytest
 import torch
 from PIL import Image
 
+from ulfloc_ns.common.cameras import Camera, undistort
+from ulfloc_ns.common.images import read_image
 from ulfloc_ns.dataparsers.base import DatasetError
 from ulfloc_ns.dataparsers.posed_colmap import PosedColmapDataParserConfig
+
+from ..lenses import through_lens
 
 
 def parse(root, split, **kw):
@@ -63,6 +67,25 @@ def test_distorted_camera_is_undistorted_once_for_all_splits(synthetic_root, syn
     assert torch.equal(train.cameras.fx[0], test.cameras.fx[0]) and torch.equal(train.cameras.cx[0], test.cameras.cx[0])
     assert all(str(p).startswith(str(tmp_path / "cache")) for p in train.image_filenames + test.image_filenames)
     assert not torch.isclose(train.cameras.fx[0, 0], torch.tensor(K[0, 0], dtype=torch.float32))
+
+
+def test_fisheye_images_are_trained_on_their_pinhole_views(synthetic_root, synthetic_scene, tmp_path):
+    """An OPENCV_FISHEYE camera's images reach nerfstudio undistorted, with the pinhole K that
+    `common.cameras.undistort` gives (tests/common/test_cameras.py checks its geometry)."""
+    root = tmp_path / "fisheye"
+    shutil.copytree(synthetic_root, root)
+    w, h = synthetic_scene.width, synthetic_scene.height
+    camera = Camera("OPENCV_FISHEYE", w, h, [160.0, 160.0, 79.0, 60.5, 0.05, 0.01, 0.0, 0.0])
+    K, dist = camera.calibration()
+    path = root / "images" / "frame_0001.png"
+    photo = through_lens(read_image(path), synthetic_scene.K.double().numpy(), K, dist)
+    Image.fromarray(photo).save(path)
+    (root / "sparse" / "0" / "cameras.txt").write_text(f"1 OPENCV_FISHEYE {w} {h} {' '.join(map(str, camera.params))}\n")
+    train = parse(root, "train", cache_dir=tmp_path / "cache")
+    expected, K_out = undistort(photo, K, dist)
+    i = next(i for i, p in enumerate(train.image_filenames) if p.name.startswith("frame_0001"))
+    assert np.array_equal(read_image(train.image_filenames[i]), expected)
+    assert np.allclose([train.cameras.fx[i, 0], train.cameras.cx[i, 0]], [K_out[0, 0], K_out[0, 2]], atol=1e-3)
 
 
 def test_sixteen_bit_grey_images_are_trained_on_their_high_byte(synthetic_root, tmp_path):

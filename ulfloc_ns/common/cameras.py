@@ -1,5 +1,6 @@
-"""Cameras: COLMAP camera models as pinhole K plus OpenCV distortion, undistortion with OpenCV, and hloc's
-query-intrinsics lines (`name MODEL W H params...`). Pixel centres at +0.5, as everywhere in the core.
+"""Cameras: COLMAP camera models (fisheyes included) as pinhole K plus OpenCV distortion, undistortion with
+OpenCV, and hloc's query-intrinsics lines (`name MODEL W H params...`). Pixel centres at +0.5, as everywhere
+in the core.
 """
 
 from __future__ import annotations
@@ -13,30 +14,46 @@ import pycolmap
 
 from .errors import UserError
 
-NUM_PARAMS = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8, "FULL_OPENCV": 12}
+NUM_PARAMS = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8, "FULL_OPENCV": 12,
+              "SIMPLE_RADIAL_FISHEYE": 4, "RADIAL_FISHEYE": 5, "OPENCV_FISHEYE": 8}
 """The supported COLMAP camera models and their parameter counts."""
+
+_TWO_FOCALS = ("PINHOLE", "OPENCV", "FULL_OPENCV", "OPENCV_FISHEYE")
+"""The models whose parameters start fx, fy, cx, cy (the others: f, cx, cy)."""
 
 # OpenCV puts pixel centres at integer coordinates; the core convention puts them at +0.5.
 _SHIFT = np.array([[1.0, 0, 0.5], [0, 1, 0.5], [0, 0, 1]])
 
 
-def opencv_distortion(model: str, params: np.ndarray, where: str) -> Optional[np.ndarray]:
-    """COLMAP camera model parameters -> OpenCV distortion coefficients (None for pinhole models)."""
+@dataclass(frozen=True)
+class Distortion:
+    """A lens's distortion in OpenCV's terms: the coefficients of `cv2`'s radial-tangential model (k1, k2,
+    p1, p2[, k3, k4, k5, k6]) or, where `fisheye`, of `cv2.fisheye`'s equidistant model (k1, k2, k3, k4:
+    r = f theta (1 + k1 theta^2 + ...)), which COLMAP's *_FISHEYE models are."""
+
+    coeffs: np.ndarray
+    fisheye: bool = False
+
+
+def opencv_distortion(model: str, params: np.ndarray, where: str) -> Optional[Distortion]:
+    """COLMAP camera model parameters -> OpenCV distortion (None for pinhole models)."""
     if model in ("SIMPLE_PINHOLE", "PINHOLE"):
         return None
-    if model == "SIMPLE_RADIAL":
-        return np.array([params[3], 0, 0, 0], dtype=np.float64)
-    if model == "RADIAL":
-        return np.array([params[3], params[4], 0, 0], dtype=np.float64)
-    if model == "OPENCV":
-        return np.asarray(params[4:8], dtype=np.float64)
-    if model == "FULL_OPENCV":
-        k1, k2, p1, p2, k3, k4, k5, k6 = params[4:12]
-        return np.array([k1, k2, p1, p2, k3, k4, k5, k6], dtype=np.float64)
-    raise UserError(f"{where}: camera model {model} is not supported (use one of {', '.join(NUM_PARAMS)})")
+    k = np.zeros(4)
+    if model in ("SIMPLE_RADIAL", "SIMPLE_RADIAL_FISHEYE"):
+        k[0] = params[3]
+    elif model in ("RADIAL", "RADIAL_FISHEYE"):
+        k[:2] = params[3:5]
+    elif model in ("OPENCV", "OPENCV_FISHEYE"):
+        k = np.asarray(params[4:8], dtype=np.float64)
+    elif model == "FULL_OPENCV":
+        k = np.asarray(params[4:12], dtype=np.float64)  # k1, k2, p1, p2, k3, k4, k5, k6: OpenCV's order too
+    else:
+        raise UserError(f"{where}: camera model {model} is not supported (use one of {', '.join(NUM_PARAMS)})")
+    return Distortion(k, fisheye=model.endswith("_FISHEYE"))
 
 
-def calibration(model: str, params: np.ndarray, width: int, height: int, where: str) -> Tuple[np.ndarray, Optional[np.ndarray]]:
+def calibration(model: str, params: np.ndarray, width: int, height: int, where: str) -> Tuple[np.ndarray, Optional[Distortion]]:
     """Checked pinhole K [3,3] and distortion of a COLMAP camera (positive finite focal lengths, a
     principal point inside the image, finite distortion)."""
     if model not in NUM_PARAMS:
@@ -46,7 +63,7 @@ def calibration(model: str, params: np.ndarray, width: int, height: int, where: 
     if width < 1 or height < 1:
         raise UserError(f"{where}: the image size {width}x{height} is not positive")
     params = np.asarray(params, dtype=np.float64)
-    f, c = (params[:2], params[2:4]) if model in ("PINHOLE", "OPENCV", "FULL_OPENCV") else (params[:1].repeat(2), params[1:3])
+    f, c = (params[:2], params[2:4]) if model in _TWO_FOCALS else (params[:1].repeat(2), params[1:3])
     if not np.all(np.isfinite(params)) or np.any(f <= 0):
         raise UserError(f"{where}: focal lengths must be positive and every parameter finite, got {params.tolist()}")
     if not (0 < c[0] < width and 0 < c[1] < height):
@@ -55,7 +72,7 @@ def calibration(model: str, params: np.ndarray, width: int, height: int, where: 
     return K, opencv_distortion(model, params, where)
 
 
-def parse_intrinsics_line(line: str, where: str) -> Tuple[str, np.ndarray, Optional[np.ndarray], int, int]:
+def parse_intrinsics_line(line: str, where: str) -> Tuple[str, np.ndarray, Optional[Distortion], int, int]:
     """One hloc query-intrinsics line `name MODEL W H params...` -> (name, K, distortion, W, H). The name
     may contain spaces: it is everything before the model's name."""
     parts = line.split()
@@ -97,27 +114,55 @@ class Camera:
         except (IndexError, ValueError):
             raise UserError(f"camera {line!r}: expected 'MODEL W H params...'") from None
 
-    def calibration(self) -> Tuple[np.ndarray, Optional[np.ndarray]]:
+    def calibration(self) -> Tuple[np.ndarray, Optional[Distortion]]:
         """Checked pinhole K [3,3] and OpenCV distortion (None for pinhole models)."""
         return calibration(self.model, np.asarray(self.params, dtype=np.float64), self.width, self.height,
                            f"camera {self.model} {self.width}x{self.height}")
 
 
-def has_distortion(dist: Optional[np.ndarray]) -> bool:
-    return dist is not None and bool(np.any(dist != 0))
+def has_distortion(dist: Optional[Distortion]) -> bool:
+    """Whether images of the camera need undistorting (a fisheye does with all coefficients zero)."""
+    return dist is not None and (dist.fisheye or bool(np.any(dist.coeffs != 0)))
 
 
-def undistorted_intrinsics(K: np.ndarray, dist: Optional[np.ndarray], width: int, height: int, downscale: int = 1):
-    """Pinhole K (and size) of an image after `undistort` (all pixels valid: alpha 0) and downscaling."""
+def _fisheye_pinhole(K: np.ndarray, k: np.ndarray, width: int, height: int) -> np.ndarray:
+    """OpenCV-convention pinhole K [3,3] for a fisheye's K [3,3] and coefficients k [4]: its principal point,
+    and the shortest focal length (widest view) whose every pixel sees the fisheye image, but at least half
+    the fisheye's, which keeps the centre's detail where a lens of 180 degrees or more would need it near 0
+    (OpenCV's balance 0, which nerfstudio uses, puts such a principal point thousands of pixels away)."""
+    t = np.linspace(0.0, 1.0, 257)[:, None]
+    corners = np.array([[0.0, 0.0], [width - 1, 0.0], [width - 1, height - 1], [0.0, height - 1]])
+    border = np.concatenate([a + t * (b - a) for a, b in zip(corners, np.roll(corners, -1, axis=0))])  # [M,2] px
+    rays = (border - K[:2, 2]) / np.diag(K)[:2]  # [M,2] at scale 1 (the fisheye's focal length)
+
+    def sees_image(scale: float) -> bool:
+        px = cv2.fisheye.distortPoints((rays / scale)[None], K, k)[0]
+        return bool(np.all((px >= 0) & (px <= (width - 1, height - 1))))  # no blend with the black outside
+
+    lo, hi = 0.5, 1.0 if sees_image(1.0) else 2.0  # a lens of little distortion needs a longer focal length
+    if sees_image(lo):
+        hi = lo
+    while hi - lo > 1e-6:  # bisection: the view narrows as the focal length grows
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if sees_image(mid) else (mid, hi)
+    return np.array([[K[0, 0] * hi, 0, K[0, 2]], [0, K[1, 1] * hi, K[1, 2]], [0, 0, 1.0]])
+
+
+def undistorted_intrinsics(K: np.ndarray, dist: Optional[Distortion], width: int, height: int, downscale: int = 1):
+    """Pinhole K (and size) of an image after `undistort` and downscaling: the same size, zoomed so that every
+    pixel sees the image (OpenCV's alpha 0; a fisheye: `_fisheye_pinhole`)."""
     if has_distortion(dist):
         K_cv = np.linalg.inv(_SHIFT) @ K
-        K_new, _ = cv2.getOptimalNewCameraMatrix(K_cv, dist, (width, height), 0.0, (width, height))
+        if dist.fisheye:
+            K_new = _fisheye_pinhole(K_cv, dist.coeffs, width, height)
+        else:
+            K_new, _ = cv2.getOptimalNewCameraMatrix(K_cv, dist.coeffs, (width, height), 0.0, (width, height))
         K = _SHIFT @ K_new
     w, h = width // downscale, height // downscale
     return np.diag([w / width, h / height, 1.0]) @ K, w, h
 
 
-def undistort(image: np.ndarray, K: np.ndarray, dist: Optional[np.ndarray], downscale: int = 1, nearest: bool = False):
+def undistort(image: np.ndarray, K: np.ndarray, dist: Optional[Distortion], downscale: int = 1, nearest: bool = False):
     """Undistorts and downscales an image (a mask with `nearest`); returns it with its pinhole K (see
     `undistorted_intrinsics`)."""
     height, width = image.shape[:2]
@@ -125,7 +170,8 @@ def undistort(image: np.ndarray, K: np.ndarray, dist: Optional[np.ndarray], down
     if has_distortion(dist):
         K_full = np.diag([width / w, height / h, 1.0]) @ K_out
         unshift = np.linalg.inv(_SHIFT)
-        mapx, mapy = cv2.initUndistortRectifyMap(unshift @ K, dist, None, unshift @ K_full, (width, height), cv2.CV_32FC1)
+        rectify = cv2.fisheye.initUndistortRectifyMap if dist.fisheye else cv2.initUndistortRectifyMap
+        mapx, mapy = rectify(unshift @ K, dist.coeffs, np.eye(3), unshift @ K_full, (width, height), cv2.CV_32FC1)
         image = cv2.remap(image, mapx, mapy, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
                           borderMode=cv2.BORDER_CONSTANT)
     if downscale > 1:

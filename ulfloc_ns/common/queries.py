@@ -10,7 +10,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 
-from .cameras import undistort
+from .cameras import Distortion, undistort
 from .errors import UserError
 from .images import read_image
 
@@ -26,8 +26,8 @@ class Query:
     """[3,3] pinhole intrinsics of the image as stored (before undistortion)."""
     size: Tuple[int, int]
     """(W, H) that the intrinsics are for."""
-    dist: Optional[np.ndarray] = None
-    """OpenCV distortion coefficients, or None for a pinhole image."""
+    dist: Optional[Distortion] = None
+    """The lens distortion, or None for a pinhole image."""
     gt_w2c: Optional[np.ndarray] = None
     index: int = 0
     """Position in the full query list (the order of the outputs)."""

@@ -28,7 +28,7 @@ from nerfstudio.data.scene_box import SceneBox
 from nerfstudio.utils.rich_utils import CONSOLE
 from PIL import Image
 
-from ..common.cameras import has_distortion, undistort, undistorted_intrinsics
+from ..common.cameras import Distortion, has_distortion, undistort, undistorted_intrinsics
 from ..common.errors import UserError
 from ..common.images import DEEP_GREY, read_image
 
@@ -47,8 +47,8 @@ class Frame:
     width: int
     height: int
     w2c: np.ndarray
-    dist: Optional[np.ndarray] = None
-    """OpenCV distortion coefficients (k1, k2, p1, p2[, k3, ...]) or None for a pinhole camera."""
+    dist: Optional[Distortion] = None
+    """The lens distortion, None for a pinhole camera."""
     mask: Optional[Path] = None
 
 
@@ -145,7 +145,8 @@ class UlflocDataParser(DataParser):
         plain = not has_distortion(frame.dist) and d == 1
         if plain and check_image(frame.image, frame.width, frame.height) not in DEEP_GREY:
             return frame.image, frame.mask, K, w, h
-        sig = hashlib.sha1(np.concatenate([frame.K.ravel(), [] if frame.dist is None else frame.dist, [d]]).tobytes())
+        lens = [] if frame.dist is None else [*frame.dist.coeffs, float(frame.dist.fisheye)]
+        sig = hashlib.sha1(np.concatenate([frame.K.ravel(), lens, [d]]).tobytes())
         folder = self.cache_root / f"d{d}-{sig.hexdigest()[:8]}"
         out = [folder / (frame.name + ".png"), None if frame.mask is None else folder / (frame.name + ".mask.png")]
         for src, dst, nearest in ((frame.image, out[0], False), (frame.mask, out[1], True)):

@@ -18,6 +18,7 @@ from typing import Dict, List, Optional, Tuple, Type
 import numpy as np
 from nerfstudio.utils.rich_utils import CONSOLE
 
+from ..common.cameras import Distortion
 from ..common.geometry import qvec_to_rotmat
 from .base import DatasetError, Frame, SceneFrames, UlflocDataParser, UlflocDataParserConfig
 
@@ -78,7 +79,7 @@ def read_split(path: Path, cams: Dict[str, Tuple[float, float]], root: Path, mas
         w2c[:3, :3], w2c[:3, 3] = R, -R @ C
         K = np.array([[f, 0, size[0] / 2], [0, f, size[1] / 2], [0, 0, 1.0]])
         mask = mask_dir / (stem + ".png") if mask_dir is not None else None
-        frames.append(Frame(p[0], root / p[0], K, size[0], size[1], w2c, np.array([-k1, 0, 0, 0]), mask))
+        frames.append(Frame(p[0], root / p[0], K, size[0], size[1], w2c, Distortion(np.array([-k1, 0, 0, 0])), mask))
     return frames
 
 
