@@ -59,16 +59,18 @@ def test_weak_coarse_support_needs_the_reference_views():
 
 
 def test_a_wrong_focal_length_fails_the_query():
-    """redkitchen's test photos (session 26): with the right focal length the reference views' points fit
-    it within 1.5 % and barely better; given 0.9 times it, they fit 1.10 to 1.12 times the given one at 1.8
-    to 10.6 times lower cost. The synthetic room's flat walls fit 6 to 16 % off at 1.04 to 1.36 times."""
+    """Four real maps' test photos (session 27): with the right focal length the reference views' points
+    fit it within 1.54 %, at most 8.0 standard errors away (1.03 % off); redkitchen's given 0.97 times it fit
+    1.017 to 1.035 times the given one at 3.5 to 29 standard errors. The synthetic room's flat walls fit 6
+    to 16 % off at 0.7 to 4.3 of their large standard errors."""
     cfg = LocalizeConfig()
     K = np.diag([131.25, 131.25, 1.0])
-    refs = lambda ratio, gain, points: {"references": {"focal_ratio": ratio, "focal_gain": gain, "points": points}}  # noqa: E731
-    assert wrong_focal(cfg, refs(1.015, 1.17, 20), K) is None
-    assert wrong_focal(cfg, refs(0.989, 1.0, 137), K) is None
-    kind, why = wrong_focal(cfg, refs(1.096, 1.84, 99), K)
-    assert kind == "intrinsics" and "99 points fit a focal length 1.096 times the camera's (143.9 px, not 131.2; 1.8x lower cost)" in why
-    assert wrong_focal(cfg, refs(1.060, 1.36, 48), K) is None  # a flat wall: the fit drifts, the cost barely drops
+    refs = lambda ratio, sigma, points: {"references": {"focal_ratio": ratio, "focal_sigma": sigma, "points": points}}  # noqa: E731
+    assert wrong_focal(cfg, refs(1.0154, 0.0043, 66), K) is None  # right focal, furthest off
+    assert wrong_focal(cfg, refs(0.9897, 0.0013, 207), K) is None  # right focal, most standard errors (castle)
+    kind, why = wrong_focal(cfg, refs(1.0296, 0.0026, 103), K)
+    assert kind == "intrinsics" and "103 points fit a focal length 1.030 times the camera's (135.1 px, not 131.2; 11 standard errors away)" in why
+    assert wrong_focal(cfg, refs(1.1556, 0.0366, 122), K) is None  # a flat wall: the fit drifts within its errors
+    assert wrong_focal(cfg, refs(1.0212, None, 61), K) is None  # fewer than 8 inliers: no standard error
     assert wrong_focal(cfg, {"references": {"points": 10}}, K) is None  # too few points: no fit, no test
     assert wrong_focal(cfg, {}, K) is None  # no reference views (the paper's pipeline): no test

@@ -1,6 +1,8 @@
 """The last refinement stage: points triangulated in training views, PnP on them, its convergence
 rule, and the pixel convention of its SIFT keypoints."""
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 
@@ -130,15 +132,20 @@ def test_sift_keypoints_follow_the_image_at_any_working_size():
 
 def test_the_query_focal_length_is_refitted_on_the_points():
     """A wrong focal length in the query's camera: the points triangulated in the training views (which
-    do not use it) fit the true one."""
-    gt, views, _ = scene(np.random.default_rng(3))
+    do not use it) fit the true one, many standard errors away from the wrong one."""
+    rng = np.random.default_rng(3)
+    gt, views, _ = scene(rng)
+    noise = rng.normal(0.0, 0.5, (len(views.xq) // 4, 2))  # half a pixel on each query keypoint (seen by 4 views)
+    views = replace(views, xq=views.xq + np.tile(noise, (4, 1)))
     start = nudge(gt, 0.5, [0.02, -0.01, 0.03])
     _, stats = solve(start, K, W, H, views, ReferenceConfig())
     assert abs(stats["focal_ratio"] - 1.0) < 0.002 and stats["focal_gain"] < 1.01
+    assert abs(stats["focal_ratio"] - 1.0) < 3 * stats["focal_sigma"] < 0.01, stats  # within its error
     for scale in (0.85, 1.2):
         wrong = K.copy()
         wrong[0, 0] *= scale
         wrong[1, 1] *= scale
         _, stats = solve(start, wrong, W, H, views, ReferenceConfig())
         assert abs(stats["focal_ratio"] * scale - 1.0) < 0.01, (scale, stats["focal_ratio"])
-        assert stats["focal_gain"] > 2.0, stats["focal_gain"]
+        assert stats["focal_gain"] > 1.5, stats["focal_gain"]
+        assert abs(stats["focal_ratio"] - 1.0) > 20 * stats["focal_sigma"], stats

@@ -29,7 +29,7 @@ FAILURE_KINDS = {
                   "the pose and the reference views' PnP does not find it either (or turns it further than "
                   "confirm_degrees)",
     "intrinsics": "the points triangulated in the training images fit another focal length than the query's "
-                  "camera (beyond refine.references.focal_tolerance): its intrinsics look wrong",
+                  "camera (beyond refine.references.focal_tolerance and focal_sigmas): its intrinsics look wrong",
 }
 """What a failed query's `failure_kind` can be; summary.json counts failures by kind."""
 

@@ -9,8 +9,8 @@ views do not replace the pose). A pose is reported only when the evidence suppor
   `refine.min_inliers` inliers and `refine.min_inlier_ratio` of the round's dense correspondences, or
   `refine.min_inliers` of them agree with the coarse pose;
 - intrinsics: the reference views' points (below) do not fit a focal length further than
-  `refine.references.focal_tolerance` from the query's, `focal_gain` times better (a wrong focal length
-  renders like a wrong distance);
+  `refine.references.focal_tolerance` from the query's and `focal_sigmas` of the fit's standard errors (a
+  wrong focal length renders like a wrong distance);
 - confirmation: evidence of one kind can be a coincidence (repetitive facades turned upside down fit a
   wrong pose with over half of a render's dense matches). Where fewer than `refine.unconfirmed_ratio`
   of the render's correspondences fit the pose (without render-and-match: fewer than
@@ -167,16 +167,19 @@ def unconfirmed(cfg: LocalizeConfig, coarse: dict, stages: dict) -> Optional[Tup
 
 def wrong_focal(cfg: LocalizeConfig, stages: dict, K: np.ndarray) -> Optional[Tuple[str, str]]:
     """("intrinsics", why) when the reference views' points fit a focal length further from K's [3,3] than
-    `refine.references.focal_tolerance`, `focal_gain` times better: the render at a wrong focal length looks
-    like the photo from a wrong distance, so nothing else refutes the pose. None otherwise, and where no
-    reference views ran."""
+    `refine.references.focal_tolerance` and `focal_sigmas` standard errors of the fit: the render at a wrong
+    focal length looks like the photo from a wrong distance, so nothing else refutes the pose. None
+    otherwise, and where no reference views ran."""
     refs, rcfg = stages.get("references", {}), cfg.refine.references
-    ratio, gain = refs.get("focal_ratio"), refs.get("focal_gain", 0.0)
-    if ratio is None or rcfg.focal_tolerance <= 0 or abs(ratio - 1.0) <= rcfg.focal_tolerance or gain < rcfg.focal_gain:
+    ratio, sigma = refs.get("focal_ratio"), refs.get("focal_sigma")
+    if ratio is None or sigma is None or rcfg.focal_tolerance <= 0:
+        return None
+    off = abs(ratio - 1.0)
+    if off <= rcfg.focal_tolerance or off <= rcfg.focal_sigmas * sigma:
         return None
     return "intrinsics", (f"the reference views' {refs['points']} points fit a focal length {ratio:.3f} times the "
-                          f"camera's ({ratio * K[0, 0]:.1f} px, not {K[0, 0]:.1f}; {gain:.1f}x lower cost): check "
-                          "the query's intrinsics")
+                          f"camera's ({ratio * K[0, 0]:.1f} px, not {K[0, 0]:.1f}; {off / sigma:.0f} standard "
+                          "errors away): check the query's intrinsics")
 
 
 class Localizer:

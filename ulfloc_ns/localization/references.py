@@ -33,7 +33,7 @@ import torch
 from ..common.blocks import ColumnArgmax, similarity_blocks
 from ..common.errors import UserError
 from ..common.queries import Query
-from .pnp import msac_cost, solve_pnp
+from .pnp import msac_cost, reprojection_errors, solve_pnp
 
 
 @dataclass
@@ -61,18 +61,18 @@ class ReferenceConfig:
     """Every `holdout`-th triangulated point only judges the first PnP (the convergence rule)."""
     cache_views: int = 64
     """Training views whose features are kept in memory (least recently used go first)."""
-    focal_tolerance: float = 0.05
+    focal_tolerance: float = 0.015
     """The query's focal length is refitted with the pose on the triangulated points (they come from the
-    training images alone); a fit more than this fraction away from the given one, that also lowers the
-    points' cost `focal_gain` times, fails the query (kind `intrinsics`). With the right focal length the
-    fits stayed within 1.5 % on four real maps; given one 10 % off, they were 9.6 to 12 % off, and the
-    poses (all reported before this test) 2.6-4.0 m wrong on castle-P30, 1.2-1.6 m on Herz-Jesus
-    (docs/benchmarks.md, session 26). 0: no test."""
-    focal_gain: float = 1.5
-    """How many times lower the points' MSAC cost must be with the fitted focal length: on a flat wall seen
-    square-on, focal length and distance trade off and the fit drifts (the synthetic room's walls: 6 to 16 %
-    off at 1.04 to 1.36 times lower cost, with the right focal length); a focal length 10 % off gave 1.25 to
-    10.6 times on the real maps (3 of castle's 16 photos under 1.5, still reported 3.2 m wrong)."""
+    training images alone); a fit more than this fraction away from the given one, and more than
+    `focal_sigmas` of its standard errors, fails the query (kind `intrinsics`). With the right focal length
+    the fits of the four real maps' 49 test photos were within 1.54 %; given one 3 % off, castle-P30's
+    poses were 0.8-1.1 m wrong, Herz-Jesus' 0.25-0.46 m (docs/benchmarks.md, sessions 26 and 27). 0: no
+    test."""
+    focal_sigmas: float = 6.0
+    """How many standard errors (`focal_sigma`, from the fit's normal matrix) the fit must be away. With the
+    right focal length: at most 8.0 (castle, 1.03 % off), and 4.3 among fits over 1.5 % off: on a flat wall
+    seen square-on focal length and distance trade off, and the synthetic room's walls fit 6 to 16 % off at
+    0.7 to 4.3 standard errors of 2.4 to 8.8 %. A focal length 3 % off on the real maps: 3.5 to 57."""
 
 
 def sift(image: np.ndarray, long_edge: int, n: int) -> Tuple[np.ndarray, torch.Tensor]:
@@ -295,15 +295,16 @@ def solve(pose: np.ndarray, K: np.ndarray, W: int, H: int, views: ViewMatches, c
             pose = first.w2c
     fit = focal_fit(pose, p2d, p3d, K, W, H, thr)
     if fit is not None:
-        stats["focal_ratio"], stats["focal_gain"] = fit
+        stats["focal_ratio"], stats["focal_gain"], stats["focal_sigma"] = fit
     return pose, stats
 
 
 def focal_fit(w2c: np.ndarray, p2d: np.ndarray, p3d: np.ndarray, K: np.ndarray, W: int, H: int, thr: float
-              ) -> Optional[Tuple[float, float]]:
+              ) -> Optional[Tuple[float, float, float]]:
     """The focal length that [N,2] pixels of points [N,3] fit best, refined with the pose w2c [4,4] (COLMAP's
-    robust refinement, loss scale `thr` px), over the one in K [3,3]; and how many times lower the points'
-    MSAC cost is with it than with K's (the pose refined either way). None where a refinement fails."""
+    robust refinement, loss scale `thr` px), over the one in K [3,3]; how many times lower the points' MSAC
+    cost is with it than with K's (the pose refined either way); and the fit's standard error over the
+    focal length (`focal_sigma`). None where a refinement fails."""
     costs, ratio = [], 1.0
     for free in (False, True):
         camera = pycolmap.Camera(model="PINHOLE", width=W, height=H, params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
@@ -318,4 +319,31 @@ def focal_fit(w2c: np.ndarray, p2d: np.ndarray, p3d: np.ndarray, K: np.ndarray, 
         K_fit[0, 0], K_fit[1, 1] = camera.params[0], camera.params[1]
         costs.append(msac_cost(T, p2d, p3d, K_fit, thr))
         ratio = float(camera.params[0] / K[0, 0])
-    return ratio, costs[0] / max(costs[1], 1e-12)
+    return ratio, costs[0] / max(costs[1], 1e-12), focal_sigma(T, p2d, p3d, K_fit, thr)
+
+
+def focal_sigma(w2c: np.ndarray, p2d: np.ndarray, p3d: np.ndarray, K: np.ndarray, thr: float) -> float:
+    """Standard error of a pose-and-focal-length fit's focal length, over the focal length, from the normal
+    matrix of its inliers' reprojection residuals (Gauss-Newton, pose and focal length together): large where
+    focal length and distance trade off (a flat wall seen square-on), small where the points' depths differ.
+    inf with fewer than 8 inliers."""
+    inl = reprojection_errors(w2c, p2d, p3d, K) < thr
+    if inl.sum() < 8:
+        return float("inf")
+    x, X = p2d[inl], p3d[inl]
+
+    def residuals(d: np.ndarray) -> np.ndarray:  # d [7]: rotation vector, translation, log focal scale
+        R = cv2.Rodrigues(d[:3])[0] @ w2c[:3, :3]
+        cam = X @ R.T + w2c[:3, 3] + d[3:6]
+        uv = np.exp(d[6]) * np.diag(K)[:2] * cam[:, :2] / cam[:, 2:] + K[:2, 2]
+        return (uv - x).ravel()
+
+    eps = 1e-6
+    J = np.stack([(residuals(e) - residuals(-e)) / (2 * eps) for e in np.eye(7) * eps], axis=1)  # [2n,7]
+    r = residuals(np.zeros(7))
+    dof = max(len(r) - 7, 1)
+    try:
+        cov = np.linalg.inv(J.T @ J) * (r @ r / dof)
+    except np.linalg.LinAlgError:
+        return float("inf")
+    return float(np.sqrt(max(cov[6, 6], 0.0)))
