@@ -72,5 +72,6 @@ def test_a_wrong_focal_length_fails_the_query():
     assert kind == "intrinsics" and "103 points fit a focal length 1.030 times the camera's (135.1 px, not 131.2; 11 standard errors away)" in why
     assert wrong_focal(cfg, refs(1.1556, 0.0366, 122), K) is None  # a flat wall: the fit drifts within its errors
     assert wrong_focal(cfg, refs(1.0212, None, 61), K) is None  # fewer than 8 inliers: no standard error
+    assert wrong_focal(cfg, refs(1.2, 0.0, 400), K)[0] == "intrinsics"  # exact points: no error at all
     assert wrong_focal(cfg, {"references": {"points": 10}}, K) is None  # too few points: no fit, no test
     assert wrong_focal(cfg, {}, K) is None  # no reference views (the paper's pipeline): no test

@@ -178,7 +178,7 @@ def wrong_focal(cfg: LocalizeConfig, stages: dict, K: np.ndarray) -> Optional[Tu
     if off <= rcfg.focal_tolerance or off <= rcfg.focal_sigmas * sigma:
         return None
     return "intrinsics", (f"the reference views' {refs['points']} points fit a focal length {ratio:.3f} times the "
-                          f"camera's ({ratio * K[0, 0]:.1f} px, not {K[0, 0]:.1f}; {off / sigma:.0f} standard "
+                          f"camera's ({ratio * K[0, 0]:.1f} px, not {K[0, 0]:.1f}; {off / max(sigma, 1e-12):.0f} standard "
                           "errors away): check the query's intrinsics")
 
 

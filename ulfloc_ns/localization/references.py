@@ -65,7 +65,7 @@ class ReferenceConfig:
     """The query's focal length is refitted with the pose on the triangulated points (they come from the
     training images alone); a fit more than this fraction away from the given one, and more than
     `focal_sigmas` of its standard errors, fails the query (kind `intrinsics`). With the right focal length
-    the fits of the four real maps' 49 test photos were within 1.54 %; given one 3 % off, castle-P30's
+    the 48 fits of the four real maps' 49 test photos were within 1.54 %; given one 3 % off, castle-P30's
     poses were 0.8-1.1 m wrong, Herz-Jesus' 0.25-0.46 m (docs/benchmarks.md, sessions 26 and 27). 0: no
     test."""
     focal_sigmas: float = 6.0
