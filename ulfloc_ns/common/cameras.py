@@ -5,6 +5,7 @@ in the core.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import List, Optional, Sequence, Tuple
 
@@ -125,36 +126,40 @@ def has_distortion(dist: Optional[Distortion]) -> bool:
     return dist is not None and (dist.fisheye or bool(np.any(dist.coeffs != 0)))
 
 
-def _fisheye_pinhole(K: np.ndarray, k: np.ndarray, width: int, height: int) -> np.ndarray:
-    """OpenCV-convention pinhole K [3,3] for a fisheye's K [3,3] and coefficients k [4]: its principal point,
-    and the shortest focal length (widest view) whose every pixel sees the fisheye image, but at least half
-    the fisheye's, which keeps the centre's detail where a lens of 180 degrees or more would need it near 0
-    (OpenCV's balance 0, which nerfstudio uses, puts such a principal point thousands of pixels away)."""
+@functools.lru_cache(maxsize=64)
+def _fisheye_scale(K: Tuple[float, float, float, float], k: Tuple[float, ...], width: int, height: int) -> float:
+    """For a fisheye's fx, fy, cx, cy (OpenCV's pixel centres) and coefficients k: the factor on its focal
+    lengths of the shortest pinhole focal length (widest view, same principal point) whose every pixel sees
+    the fisheye image, but at least 0.5, which keeps the centre's detail where a lens of 180 degrees or
+    more would need it near 0 (OpenCV's balance 0, which nerfstudio uses, puts such a principal point
+    thousands of pixels away). Cached: every frame of a camera asks (about 20 distortions of its border)."""
+    K_cv = np.array([[K[0], 0, K[2]], [0, K[1], K[3]], [0, 0, 1.0]])
     t = np.linspace(0.0, 1.0, 257)[:, None]
     corners = np.array([[0.0, 0.0], [width - 1, 0.0], [width - 1, height - 1], [0.0, height - 1]])
     border = np.concatenate([a + t * (b - a) for a, b in zip(corners, np.roll(corners, -1, axis=0))])  # [M,2] px
-    rays = (border - K[:2, 2]) / np.diag(K)[:2]  # [M,2] at scale 1 (the fisheye's focal length)
+    rays = (border - K[2:]) / K[:2]  # [M,2] at scale 1 (the fisheye's focal length)
 
     def sees_image(scale: float) -> bool:
-        px = cv2.fisheye.distortPoints((rays / scale)[None], K, k)[0]
+        px = cv2.fisheye.distortPoints((rays / scale)[None], K_cv, np.array(k))[0]
         return bool(np.all((px >= 0) & (px <= (width - 1, height - 1))))  # no blend with the black outside
 
     lo, hi = 0.5, 1.0 if sees_image(1.0) else 2.0  # a lens of little distortion needs a longer focal length
     if sees_image(lo):
-        hi = lo
+        return lo
     while hi - lo > 1e-6:  # bisection: the view narrows as the focal length grows
         mid = 0.5 * (lo + hi)
         lo, hi = (lo, mid) if sees_image(mid) else (mid, hi)
-    return np.array([[K[0, 0] * hi, 0, K[0, 2]], [0, K[1, 1] * hi, K[1, 2]], [0, 0, 1.0]])
+    return hi
 
 
 def undistorted_intrinsics(K: np.ndarray, dist: Optional[Distortion], width: int, height: int, downscale: int = 1):
     """Pinhole K (and size) of an image after `undistort` and downscaling: the same size, zoomed so that every
-    pixel sees the image (OpenCV's alpha 0; a fisheye: `_fisheye_pinhole`)."""
+    pixel sees the image (OpenCV's alpha 0; a fisheye: `_fisheye_scale`)."""
     if has_distortion(dist):
         K_cv = np.linalg.inv(_SHIFT) @ K
         if dist.fisheye:
-            K_new = _fisheye_pinhole(K_cv, dist.coeffs, width, height)
+            scale = _fisheye_scale((K_cv[0, 0], K_cv[1, 1], K_cv[0, 2], K_cv[1, 2]), tuple(dist.coeffs), width, height)
+            K_new = K_cv @ np.diag([scale, scale, 1.0])  # the focal lengths, not the principal point
         else:
             K_new, _ = cv2.getOptimalNewCameraMatrix(K_cv, dist.coeffs, (width, height), 0.0, (width, height))
         K = _SHIFT @ K_new
