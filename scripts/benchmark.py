@@ -198,12 +198,15 @@ def stage_train(b: Benchmark, res: Results) -> None:
     out = timed(b.device, run)
     tm = out.pop("map")
     out.update(config=str(cfg.get_base_dir() / "config.yml"), steps=b.steps,
-               ms_per_iteration=1000 * out["train_loop_seconds"] / b.steps,
-               gaussians=int(tm.model.num_points), psnr_test=split_psnr(tm, "test"), psnr_train=split_psnr(tm, "train"))
+               ms_per_iteration=1000 * out["train_loop_seconds"] / b.steps, gaussians=int(tm.model.num_points))
+    # The map is recorded before its PSNR, which may fail: a GPU session's later runs resume from it.
+    res.put(out, "train")
+    psnr = attempt(res, ("train", "psnr"), {}, lambda: {s: split_psnr(tm, s) for s in ("test", "train")})
+    if psnr is not None:
+        res.put({**out, "psnr_test": psnr["test"], "psnr_train": psnr["train"]}, "train")
     del tm
     if b.device.startswith("cuda"):
         torch.cuda.empty_cache()
-    res.put(out, "train")
 
 
 def stage_landmarks(b: Benchmark, res: Results, tm) -> None:
@@ -457,7 +460,7 @@ def markdown(res: Results, b: Benchmark) -> str:
         lines += ["| iterations | wall | loop ms/iter | Gaussians | test PSNR | train PSNR | peak alloc MiB | peak smi MiB |",
                   "|---|---|---|---|---|---|---|---|",
                   f"| {t['steps']} | {t['seconds']:.0f} s | {t['ms_per_iteration']:.1f} | {t['gaussians']:,} | "
-                  f"{t['psnr_test']:.2f} | {t['psnr_train']:.2f} | {_fmt(t.get('peak_allocated_mib'), '.0f')} | "
+                  f"{_fmt(t.get('psnr_test'))} | {_fmt(t.get('psnr_train'))} | {_fmt(t.get('peak_allocated_mib'), '.0f')} | "
                   f"{_fmt(t.get('peak_nvidia_smi_mib'), '.0f')} |", ""]
     if "landmarks" in d:
         lines += ["| landmarks | count | seconds | peak alloc MiB |", "|---|---|---|---|"]

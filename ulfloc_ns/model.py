@@ -129,7 +129,9 @@ class UlflocModel(SplatfactoModel):
         render_mode: Literal["RGB", "RGB+ED"] = "RGB+ED",
         sh_degree: Optional[int] = None,
     ):
-        """`ulfloc_ns.render.gaussians.render_gaussians` of the model's Gaussians (see there)."""
+        """`ulfloc_ns.render.gaussians.render_gaussians` of the model's Gaussians (see there). The views go
+        to the model's device: nerfstudio's `Cameras.get_intrinsics_matrices` builds Ks on the CPU."""
+        viewmats, Ks = viewmats.to(self.device), Ks.to(self.device)
         return render_gaussians(self.gauss_params, viewmats, Ks, width, height, render_mode, sh_degree,
                                 self.config.rasterize_mode, self.config.rasterizer, self.strategy.absgrad)
 
@@ -141,7 +143,7 @@ class UlflocModel(SplatfactoModel):
             c2w = camera.camera_to_worlds
         scale = self._get_downscale_factor()
         camera.rescale_output_resolution(1 / scale)
-        K = camera.get_intrinsics_matrices().to(self.device)
+        K = camera.get_intrinsics_matrices()
         W, H = int(camera.width.item()), int(camera.height.item())
         camera.rescale_output_resolution(scale)
         self.last_size = (H, W)
