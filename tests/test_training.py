@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -59,3 +60,22 @@ def test_ns_train_can_build_landmarks_after_training(synthetic_root, tmp_path):
     config_path = train(cfg)
     lm = Landmarks.load(config_path.parent / "landmarks.pt")
     assert len(lm) > 100 and lm.info["features"] == "xfeat" and lm.info["step"] == 4
+
+
+def test_runs_in_one_process_write_only_their_own_logs(synthetic_root, tmp_path):
+    from nerfstudio.utils import writer
+
+    from ulfloc_ns.dataparsers.posed_colmap import PosedColmapDataParserConfig
+    from ulfloc_ns.training import make_config, setup_trainer
+
+    def run(name: str) -> Path:
+        cfg = make_config(PosedColmapDataParserConfig(data=synthetic_root), tmp_path / name, max_steps=3, device="cpu")
+        setup_trainer(cfg).train()
+        return next(cfg.get_base_dir().rglob("events.out.tfevents*"))
+
+    first = run("a")
+    size = first.stat().st_size
+    run("b")
+    # nerfstudio's writers are module globals: without the reset, the second run's events went to both files.
+    assert first.stat().st_size == size
+    assert sum(isinstance(w, writer.TensorboardWriter) for w in writer.EVENT_WRITERS) == 1

@@ -55,6 +55,19 @@ def make_config(
     return cfg
 
 
+def _reset_event_writers() -> None:
+    """Closes and forgets the earlier runs' writers. nerfstudio keeps them in a module-global list that
+    every Trainer appends to, so in one process (tests, the benchmark's train-speed stage) each later
+    run also wrote every earlier run's tensorboard file and printed its progress table again (on the
+    H100, the profiles of the second, fourth and sixth run wrote 2,760, 5,518 and 8,339 records)."""
+    from nerfstudio.utils import writer
+
+    for w in writer.EVENT_WRITERS:
+        if isinstance(w, writer.TensorboardWriter):
+            w.tb_writer.close()
+    writer.EVENT_WRITERS.clear()
+
+
 def setup_trainer(config: TrainerConfig) -> Trainer:
     """Writes config.yml and returns a ready Trainer (call `.train()`); the run lives in
     `config.get_base_dir()`. Seeds Python, NumPy and torch with `config.machine.seed` first, as
@@ -67,6 +80,7 @@ def setup_trainer(config: TrainerConfig) -> Trainer:
     torch.manual_seed(config.machine.seed)
     config.set_timestamp()
     config.save_config()
+    _reset_event_writers()
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup()
     return trainer
