@@ -3,8 +3,8 @@
 # scripts/gpu_bench.sh detached unless it already runs, wait up to $1 seconds (default 540) for it, then
 # copy the results and logs into $OUT. Call it again, on the same warm machine, until .bench/DONE exists.
 #   run(command="bash scripts/gpu_poll.sh 540", carry=[".whl", ".data/fox2", ".data/redkitchen"])
-# .whl: `bash ../shared/device/fetch-wheels.sh`, then tensorly and rawpy moved out and
-# ../shared/device/sitecustomize.py copied in (its stubs replace them), to stay under the 64 MiB carry;
+# The device lets a warm machine go after 30 s idle: call again at once. Carry (61 MiB of the 64):
+# .whl: scripts/device_wheels.py (40 MiB: pycolmap 3.13, two wheels trimmed, tensorly and rawpy stubbed);
 # .data/fox2: scripts/downscale_scene.py --factor 2; .data/redkitchen: scripts/slim_7scenes.py.
 set -u
 end=$((SECONDS + ${1:-540}))
