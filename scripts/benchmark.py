@@ -182,6 +182,33 @@ class Results:
         write_json(self.path, self.data)
 
 
+def train_clocked(trainer) -> Dict[str, float]:
+    """`trainer.train()` timed whole (`loop_seconds`: with the first iterations' CUDA warm-up, splatfacto's
+    torch.compile and the last checkpoint) and over its last 90 % of iterations
+    (`steady_ms_per_iteration`, the GPU synchronised at both marks): short runs differ by those fixed
+    costs otherwise."""
+    total = trainer.config.max_num_iterations
+    skip, marks = max(1, total // 10), {}
+    inner = trainer.train_iteration
+
+    def train_iteration(step: int):
+        out = inner(step)
+        done = step - trainer._start_step + 1
+        if done in (skip, total):
+            if torch.cuda.is_available():
+                torch.cuda.synchronize()
+            marks[done] = time.perf_counter()
+        return out
+
+    trainer.train_iteration = train_iteration  # the loop calls it through the instance
+    t0 = time.perf_counter()
+    trainer.train()
+    out = {"loop_seconds": time.perf_counter() - t0}
+    if total > skip and len(marks) == 2:
+        out["steady_ms_per_iteration"] = 1000 * (marks[total] - marks[skip]) / (total - skip)
+    return out
+
+
 def stage_train(b: Benchmark, res: Results) -> None:
     from ulfloc_ns.evaluation.render_metrics import split_psnr
     from ulfloc_ns.loading import TrainedMap
@@ -191,9 +218,8 @@ def stage_train(b: Benchmark, res: Results) -> None:
 
     def run() -> dict:
         trainer = setup_trainer(cfg)
-        t0 = time.perf_counter()
-        trainer.train()
-        return {"train_loop_seconds": time.perf_counter() - t0, "map": TrainedMap.from_pipeline(cfg, trainer.pipeline)}
+        clock = train_clocked(trainer)
+        return {"train_loop_seconds": clock.pop("loop_seconds"), **clock, "map": TrainedMap.from_pipeline(cfg, trainer.pipeline)}
 
     out = timed(b.device, run)
     tm = out.pop("map")
@@ -393,9 +419,7 @@ def stage_train_speed(b: Benchmark, res: Results) -> None:
 
         def run() -> dict:
             trainer = setup_trainer(config(b.speed_steps, f"speed-{method}"))
-            t0 = time.perf_counter()
-            trainer.train()
-            return {"loop_seconds": time.perf_counter() - t0, "gaussians": int(trainer.pipeline.model.num_points)}
+            return {**train_clocked(trainer), "gaussians": int(trainer.pipeline.model.num_points)}
 
         out = attempt(res, ("train_speed", method), {"steps": b.speed_steps}, lambda: timed(b.device, run))
         if out is None:
@@ -457,9 +481,10 @@ def markdown(res: Results, b: Benchmark) -> str:
     lines = [f"Scene `{b.dataparser.data}`; device {d.get('device', '?')}; commit {d.get('commit', '?')}", ""]
     if "train" in d:
         t = d["train"]
-        lines += ["| iterations | wall | loop ms/iter | Gaussians | test PSNR | train PSNR | peak alloc MiB | peak smi MiB |",
-                  "|---|---|---|---|---|---|---|---|",
-                  f"| {t['steps']} | {t['seconds']:.0f} s | {t['ms_per_iteration']:.1f} | {t['gaussians']:,} | "
+        lines += ["| iterations | wall | loop ms/iter | last 90 % ms/iter | Gaussians | test PSNR | train PSNR | peak alloc MiB | peak smi MiB |",
+                  "|---|---|---|---|---|---|---|---|---|",
+                  f"| {t['steps']} | {t['seconds']:.0f} s | {t['ms_per_iteration']:.1f} | {_fmt(t.get('steady_ms_per_iteration'), '.1f')} | "
+                  f"{t['gaussians']:,} | "
                   f"{_fmt(t.get('psnr_test'))} | {_fmt(t.get('psnr_train'))} | {_fmt(t.get('peak_allocated_mib'), '.0f')} | "
                   f"{_fmt(t.get('peak_nvidia_smi_mib'), '.0f')} |", ""]
     if "landmarks" in d:
@@ -502,9 +527,9 @@ def markdown(res: Results, b: Benchmark) -> str:
                   for k, v in d["throughput"].items()]
         lines.append("")
     if "train_speed" in d:
-        lines += ["| method | iterations | ms/iteration | Gaussians |", "|---|---|---|---|"]
-        lines += [f"| {k} | {v['steps']} | {_failed(v)} | |" if "error" in v else
-                  f"| {k} | {v['steps']} | {v['ms_per_iteration']:.1f} | {v['gaussians']:,} |"
+        lines += ["| method | iterations | ms/iteration | last 90 % ms/iteration | Gaussians |", "|---|---|---|---|---|"]
+        lines += [f"| {k} | {v['steps']} | {_failed(v)} | | |" if "error" in v else
+                  f"| {k} | {v['steps']} | {v['ms_per_iteration']:.1f} | {_fmt(v.get('steady_ms_per_iteration'), '.1f')} | {v['gaussians']:,} |"
                   for k, v in d["train_speed"].items()]
         lines.append("")
     if "consistency" in d:
