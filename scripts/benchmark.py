@@ -312,6 +312,7 @@ def stage_throughput(b: Benchmark, res: Results, tm) -> None:
 
     import numpy as np
 
+    from ulfloc_ns.evaluation.metrics import timing_summary
     from ulfloc_ns.localization.batching import batched
     from ulfloc_ns.localization.localizer import LocalizeConfig, Localizer
     from ulfloc_ns.localization.queries import split_queries
@@ -362,7 +363,9 @@ def stage_throughput(b: Benchmark, res: Results, tm) -> None:
                 if serial is None:
                     break  # no reference for this configuration
                 continue
-            poses = [r.pose_w2c for r in out.pop("results")]
+            results = out.pop("results")
+            out.update(timing_summary(results))  # each query's latency by stage, workers contending
+            poses = [r.pose_w2c for r in results]
             serial = serial if serial is not None else poses
             diff = [float(np.abs(p - q).max() / max(1.0, np.abs(q).max())) for p, q in zip(poses, serial)
                     if p is not None and q is not None]

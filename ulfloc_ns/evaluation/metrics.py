@@ -53,11 +53,19 @@ def summary_header(thresholds: str, scene_units: bool) -> dict:
             "null": NULL, "failure_kinds": FAILURE_KINDS}
 
 
+def timing_summary(results: List[QueryResult]) -> dict:
+    """`seconds_per_query` (None when no query was timed) and `seconds_per_stage`: each stage's mean over
+    all timed queries, 0 where it did not run (direct alignment runs for few)."""
+    timed = [r.timing_s for r in results if "total" in r.timing_s]
+    stages = sorted({k for t in timed for k in t if k != "total"})
+    return {"seconds_per_query": float(np.mean([t["total"] for t in timed])) if timed else None,
+            "seconds_per_stage": {k: float(np.mean([t.get(k, 0.0) for t in timed])) for k in stages}}
+
+
 def summarize_results(results: List[QueryResult], thresholds: str, scene_units: bool) -> dict:
     """summary.json of a run: per stage (`coarse`: the coarse poses, for queries that got one; `final`: the
     reported poses) the medians and recalls when every query has ground truth; failures by kind and by
-    query; time per query and per stage (a stage's mean over all timed queries, 0 where it did not run:
-    direct alignment runs for few)."""
+    query; time per query and per stage (`timing_summary`)."""
     scale, unit = units(scene_units)
     thr = THRESHOLDS[thresholds]
     out = summary_header(thresholds, scene_units)
@@ -65,13 +73,8 @@ def summarize_results(results: List[QueryResult], thresholds: str, scene_units: 
         if any(r.coarse_w2c is not None for r in results):
             out["coarse"] = summarize([r.error_coarse for r in results], thr, scale, unit)
         out["final"] = summarize([r.error if r.success else None for r in results], thr, scale, unit)
-    times = [r.timing_s["total"] for r in results if "total" in r.timing_s]
-    stages = sorted({k for r in results for k in r.timing_s if k != "total"})
     kinds = [r.failure_kind or "unknown" for r in results if not r.success]
-    out.update(num_queries=len(results), num_localized=sum(r.success for r in results),
-               seconds_per_query=float(np.mean(times)) if times else None,
-               seconds_per_stage={k: float(np.mean([r.timing_s.get(k, 0.0) for r in results if "total" in r.timing_s]))
-                                  for k in stages},
+    out.update(num_queries=len(results), num_localized=sum(r.success for r in results), **timing_summary(results),
                failures_by_kind={k: kinds.count(k) for k in sorted(set(kinds))},
                failures={r.name: r.failure for r in results if not r.success})
     return out
