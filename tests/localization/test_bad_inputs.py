@@ -140,6 +140,40 @@ def test_query_folder_and_intrinsics_errors(localized, folder, tmp_path):
         run(images, tmp_path / "twice.txt")
 
 
+def test_one_camera_for_a_query_folder(localized, folder, folder_run_dir, tmp_path):
+    """--camera for the photos that --intrinsics does not list, or for all of them: a photo gets the pose its
+    line gave it, a line wins over the camera, and an unusable camera is a one-line error."""
+    config, lm = localized[0], localized[1]
+    images = tmp_path / "one camera"
+    images.mkdir()
+    for name in ("good.png", "no line.png"):
+        shutil.copy(folder[0] / name, images / name)
+    line = next(ln for ln in folder[1].read_text(encoding="utf-8-sig").splitlines() if ln.startswith("good.png "))
+    camera = line[len("good.png "):]
+
+    def run(out, **kw):
+        return Localize(config, tmp_path / out, landmarks=lm, queries=str(images), device="cpu",
+                        settings=settings_of(localized), workers=1, read_ahead=0, **kw).main()
+
+    alone = run("camera", camera=camera)
+    assert alone["num_localized"] == 2, alone["failures"]
+    serial = {r["name"]: r for r in json.loads((folder_run_dir / "results.json").read_text())}
+    pose = {r["name"]: r for r in json.loads((tmp_path / "camera" / "results.json").read_text())}["good.png"]["pose_w2c"]
+    assert np.allclose(pose, serial["good.png"]["pose_w2c"], rtol=1e-6, atol=1e-9)
+    (tmp_path / "good.txt").write_text(line + "\n")
+    both = run("both", intrinsics=tmp_path / "good.txt", camera="PINHOLE 80 60 65 65 40 30")
+    assert both["num_localized"] == 1 and "the image is 160x120, its intrinsics say 80x60" in both["failures"]["no line.png"]
+    with pytest.raises(UserError, match="a query folder needs --intrinsics"):
+        run("neither")
+    with pytest.raises(UserError, match=r"camera 'PINHOLE 160': expected 'MODEL W H params...'"):
+        run("bad", camera="PINHOLE 160")
+    with pytest.raises(UserError, match="focal lengths must be positive"):
+        run("bad", camera="PINHOLE 160 120 0 0 80 60")
+    (tmp_path / "no images").mkdir()
+    with pytest.raises(UserError, match="no images"):
+        Localize(config, tmp_path / "o", queries=str(tmp_path / "no images"), camera=camera, device="cpu").main()
+
+
 def test_a_map_with_few_landmarks_gives_failures_not_poses(localized, tmp_path):
     """Nine landmarks and 2,048 keypoints: PnP finds 'inliers' that are the same few landmarks again."""
     config, lm_path = localized[0], localized[1]

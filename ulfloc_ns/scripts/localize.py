@@ -1,7 +1,7 @@
 """`ns-localize`: build landmarks, localize queries, evaluate poses, run the demo.
 
     ns-localize build-landmarks --load-config outputs/.../config.yml [--features xfeat] [--num-landmarks 20000]
-    ns-localize localize --load-config outputs/.../config.yml [--queries test | --queries DIR --intrinsics FILE] --output-dir DIR
+    ns-localize localize --load-config outputs/.../config.yml [--queries test | --queries DIR --intrinsics FILE | --queries DIR --camera "MODEL W H params..."] --output-dir DIR
     torchrun --nproc-per-node 4 -m ulfloc_ns.scripts.localize localize ...   (queries sharded over 4 GPUs)
     ns-localize evaluate --poses DIR/poses.txt --load-config outputs/.../config.yml
     ns-localize export --load-config outputs/.../config.yml --output-dir DIR [--localization DIR]
@@ -121,6 +121,9 @@ class Localize:
     """'test' (the dataset's query split, with ground truth) or a folder of images."""
     intrinsics: Optional[Path] = None
     """For a query folder: hloc's 'name MODEL W H params...' lines."""
+    camera: Optional[str] = None
+    """For a query folder: 'MODEL W H params...' (a COLMAP cameras.txt line without its id), the camera of
+    every image that --intrinsics does not list, or of all of them without --intrinsics."""
     settings: Annotated[LocalizeConfig, Flat] = field(default_factory=LocalizeConfig)
     superpoint_weights: Optional[Path] = None
     """MagicLeap's superpoint_v1.pth, for landmarks built with SuperPoint."""
@@ -154,6 +157,7 @@ class Localize:
 
         import torch
 
+        from ..common.cameras import Camera
         from ..common.results import write_json
         from ..loading import load_map
         from ..localization.distributed import Shard
@@ -161,17 +165,17 @@ class Localize:
         from ..localization.queries import folder_queries, split_queries
         from ..localization.run import check_pipeline, describe_run, results_of, run_queries
 
-        if self.queries != "test" and self.intrinsics is None:
-            raise UserError(f"{self.queries}: a query folder needs --intrinsics")
+        if self.queries != "test":  # before the map loads: a wrong folder or camera is said at once
+            camera = Camera.from_hloc(self.camera) if self.camera is not None else None
+            queries = folder_queries(Path(self.queries), self.intrinsics, camera)
+            described = {"folder": str(Path(self.queries).resolve()),
+                         "intrinsics": None if self.intrinsics is None else str(self.intrinsics.resolve()), "camera": self.camera}
         check_pipeline(self.streams, self.batch)
         shard = Shard.from_env()
         device = self.device or (f"cuda:{shard.local_rank}" if torch.cuda.is_available() else "cpu")
         tm = load_map(self.load_config, device, self.data)
         if self.queries == "test":  # the dataset is read here only: a folder of photos needs the run folder alone
             queries, described = split_queries(tm.split_outputs("test")), {"split": "test"}
-        else:
-            queries = folder_queries(Path(self.queries), self.intrinsics)
-            described = {"folder": str(Path(self.queries).resolve()), "intrinsics": str(self.intrinsics.resolve())}
         landmarks = self.landmarks or _default_landmarks(self.load_config)
         pictures = self.output_dir / "pictures" if self.pictures else None
         loc = Localizer.from_map(tm, landmarks, self.settings, self.superpoint_weights, pictures)
