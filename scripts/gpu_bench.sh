@@ -18,6 +18,14 @@
 set -u
 stamp() { echo "$(date +%s) $*" >> .bench/steps.log; }
 stamp start "$(nvidia-smi --query-gpu=name --format=csv,noheader)"
+if [ "${BENCH:-full}" = quick ]; then  # a device budget of minutes: #15's pipelined loop on a small fox map
+  python3 scripts/benchmark.py --variants ulfloc --stages train landmarks throughput --throughput-rounds 1 \
+    --throughput-workers 4 16 --throughput-queries 32 --no-throughput-paper --out .bench/quick \
+    --steps "${FOX_STEPS:-1000}" --scene-units posed-colmap-data --data .data/fox2 --cache-dir .bench/cache-quick
+  stamp quick
+  touch .bench/DONE
+  exit
+fi
 [ -f .bench/parity.json ] || python3 scripts/gpu_parity.py --out .bench/parity.json > .bench/parity.log 2>&1
 stamp parity
 STAGES=(--stages train landmarks localize)
