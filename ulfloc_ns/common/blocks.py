@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from typing import Iterator, Optional, Tuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -36,9 +37,18 @@ def similarity_blocks(a: Tensor, b: Tensor, block: Optional[int] = None) -> Iter
 
 def knn(points: Tensor, queries: Tensor, k: int, exclude_self: bool = False,
         block: Optional[int] = None) -> Tuple[Tensor, Tensor]:
-    """Euclidean distances and indices [Q,k] (nearest first) of each query's k nearest points, points
-    [N,D] and queries [Q,D], the distances in blocks of query rows. With `exclude_self` the queries are
-    the points themselves and none is its own neighbour (a duplicate point still is)."""
+    """Euclidean distances and indices [Q,k] (nearest first) of each query's k <= N nearest points, points
+    [N,D] and queries [Q,D]: on a CPU through a k-d tree, otherwise in blocks of query rows. With
+    `exclude_self` the queries are the points themselves and none is its own neighbour (a duplicate point
+    still is)."""
+    if points.device.type == "cpu":
+        return _knn_tree(points, queries, k, exclude_self)
+    return _knn_blocks(points, queries, k, exclude_self, block)
+
+
+def _knn_blocks(points: Tensor, queries: Tensor, k: int, exclude_self: bool,
+                block: Optional[int]) -> Tuple[Tensor, Tensor]:
+    """`knn` from cdist in blocks of query rows: on a GPU, no tree to build and the blocks bound memory."""
     dist = points.new_empty(len(queries), k)
     idx = torch.empty(len(queries), k, dtype=torch.long, device=points.device)
     step = block_rows(points, len(points), block)
@@ -49,6 +59,20 @@ def knn(points: Tensor, queries: Tensor, k: int, exclude_self: bool = False,
             d[rows, rows + s] = float("inf")
         dist[s:s + step], idx[s:s + step] = d.topk(k, largest=False)
     return dist, idx
+
+
+def _knn_tree(points: Tensor, queries: Tensor, k: int, exclude_self: bool) -> Tuple[Tensor, Tensor]:
+    """`knn` through scipy's k-d tree, in float64: on a 2-core CPU 0.28 s where the blocks took 35 s for
+    K.C.'s 20,000 seeds x 32 of 373k Gaussians (cdist's float32 matrix trick also misplaced 0.06 % of them)."""
+    from scipy.spatial import cKDTree
+
+    n = k + int(exclude_self)
+    dist, idx = cKDTree(points.detach().double().numpy()).query(queries.detach().double().numpy(), list(range(1, n + 1)), workers=-1)
+    if exclude_self:  # drop each point's own index, or the farthest where a duplicate came first
+        keep = idx != np.arange(len(idx))[:, None]
+        keep[keep.all(1), -1] = False
+        dist, idx = dist[keep].reshape(-1, k), idx[keep].reshape(-1, k)
+    return torch.from_numpy(dist).to(points.dtype), torch.from_numpy(idx).long()
 
 
 class ColumnArgmax:
