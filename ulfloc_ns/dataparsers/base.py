@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import hashlib
 import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -31,6 +33,7 @@ from PIL import Image
 from ..common.cameras import Distortion, has_distortion, undistort, undistorted_intrinsics
 from ..common.errors import UserError
 from ..common.images import DEEP_GREY, read_image
+from .triangulate import IMAGE_THREADS, triangulate_pairs
 
 
 class DatasetError(UserError):
@@ -67,7 +70,7 @@ def check_rotation(R: np.ndarray, where: str, atol: float = 1e-4) -> None:
 
 def atomic_write_image(path: Path, image: np.ndarray) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
+    tmp = path.with_name(f".tmp-{os.getpid()}-{threading.get_ident()}-{path.name}")
     if not cv2.imwrite(str(tmp), image):
         raise DatasetError(f"{path}: could not write the cached image")
     os.replace(tmp, path)
@@ -161,6 +164,11 @@ class UlflocDataParser(DataParser):
             atomic_write_image(dst, undistort(img, frame.K, frame.dist, d, nearest)[0])
         return out[0], out[1], K, w, h
 
+    def prepare_all(self, frames: List[Frame]) -> List[Tuple[Path, Optional[Path], np.ndarray, int, int]]:
+        """`prepare` for each frame, in threads (OpenCV's decoding, remapping and encoding release the GIL)."""
+        with ThreadPoolExecutor(IMAGE_THREADS) as pool:
+            return list(pool.map(self.prepare, frames))
+
     @cached_property
     def seed_points(self) -> Tuple[np.ndarray, np.ndarray]:
         """The dataset's points, else triangulated ones (cached in the cache folder), else none."""
@@ -168,8 +176,6 @@ class UlflocDataParser(DataParser):
             return self.frames.points_xyz, self.frames.points_rgb
         if not self.config.triangulate_seeds:
             return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
-        from .triangulate import triangulate_pairs
-
         # Keyed by what the seeds are made of: another split, pose or image must not reuse them (seeds
         # triangulated from what are now query images would leak those views into the map), and by how
         # they are made ("v2": images read as stored; v1 turned EXIF-tagged ones and made garbage seeds).
@@ -182,8 +188,9 @@ class UlflocDataParser(DataParser):
         if cache.is_file():
             z = np.load(cache)
             return z["xyz"], z["rgb"]
-        prepared = [self.prepare(f) for f in self.frames.train]
-        images = [read_image(p[0]) for p in prepared]
+        prepared = self.prepare_all(self.frames.train)
+        with ThreadPoolExecutor(IMAGE_THREADS) as pool:
+            images = list(pool.map(read_image, [p[0] for p in prepared]))
         xyz, rgb = triangulate_pairs(images, [p[2] for p in prepared], [f.w2c for f in self.frames.train])
         CONSOLE.print(f"{self.config.data}: {len(xyz)} seed points triangulated from the training views")
         cache.parent.mkdir(parents=True, exist_ok=True)
@@ -210,7 +217,7 @@ class UlflocDataParser(DataParser):
         if not frames:
             raise DatasetError(f"{self.config.data}: the {split} split is empty")
         transform, scale = self.normalisation
-        prepared = [self.prepare(f) for f in frames]
+        prepared = self.prepare_all(frames)
         c2w = torch.from_numpy(np.stack([opencv_to_opengl_c2w(f.w2c) for f in frames])).float()
         c2w = transform @ c2w
         c2w[:, :3, 3] *= scale

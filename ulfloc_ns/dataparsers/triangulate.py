@@ -5,10 +5,15 @@ pixels, and the rays meet at more than `min_angle` degrees."""
 
 from __future__ import annotations
 
-from typing import List, Tuple
+import os
+from concurrent.futures import ThreadPoolExecutor
+from typing import List, Optional, Tuple
 
 import cv2
 import numpy as np
+
+IMAGE_THREADS = min(8, os.cpu_count() or 1)
+"""Threads for OpenCV's per-image work (reading, undistorting, SIFT, matching), which releases the GIL."""
 
 
 def triangulate_pairs(images: List[np.ndarray], Ks: List[np.ndarray], w2cs: List[np.ndarray], neighbours: int = 4,
@@ -19,41 +24,40 @@ def triangulate_pairs(images: List[np.ndarray], Ks: List[np.ndarray], w2cs: List
     Args:
         images: undistorted RGB uint8 images. Ks: pinhole [3,3] (pixel centres at +0.5). w2cs: [4,4].
     """
-    sift = cv2.SIFT_create(nfeatures=max_features)
-    feats = []
-    for img in images:
-        kps, desc = sift.detectAndCompute(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), None)
-        feats.append((np.array([k.pt for k in kps], np.float64).reshape(-1, 2) + 0.5, desc))
+    def detect(img: np.ndarray) -> Tuple[np.ndarray, Optional[np.ndarray]]:
+        kps, desc = cv2.SIFT_create(nfeatures=max_features).detectAndCompute(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), None)
+        return np.array([k.pt for k in kps], np.float64).reshape(-1, 2) + 0.5, desc
+
     centres = np.stack([-T[:3, :3].T @ T[:3, 3] for T in w2cs])
-    matcher = cv2.BFMatcher(cv2.NORM_L2)
-    pts, cols = [], []
-    for i in range(len(images)):
-        order = np.argsort(np.linalg.norm(centres - centres[i], axis=1))
-        for j in order[1 : neighbours + 1]:
-            if j < i and i in np.argsort(np.linalg.norm(centres - centres[j], axis=1))[1 : neighbours + 1]:
-                continue  # this pair was done from j's side
-            (xi, di), (xj, dj) = feats[i], feats[j]
-            if di is None or dj is None or len(di) < 2 or len(dj) < 2:
-                continue
-            good = [m for m, n in matcher.knnMatch(di, dj, k=2) if m.distance < ratio * n.distance]
-            if not good:
-                continue
-            a = xi[[m.queryIdx for m in good]]
-            b = xj[[m.trainIdx for m in good]]
-            P = [Ks[k] @ w2cs[k][:3] for k in (i, j)]
-            X = cv2.triangulatePoints(P[0], P[1], a.T, b.T)
-            X = (X[:3] / X[3]).T
-            ok = np.ones(len(X), bool)
-            for k, x in ((i, a), (j, b)):
-                c = X @ w2cs[k][:3, :3].T + w2cs[k][:3, 3]
-                uv = (c @ Ks[k].T)[:, :2] / np.maximum(c[:, 2:], 1e-12)
-                ok &= (c[:, 2] > 0) & (np.linalg.norm(uv - x, axis=1) < max_error)
-            ri, rj = X - centres[i], X - centres[j]
-            cos = (ri * rj).sum(1) / (np.linalg.norm(ri, axis=1) * np.linalg.norm(rj, axis=1) + 1e-12)
-            ok &= cos < np.cos(np.radians(min_angle))
-            px = np.clip(a[ok] - 0.5, 0, [images[i].shape[1] - 1, images[i].shape[0] - 1]).astype(int)
-            pts.append(X[ok])
-            cols.append(images[i][px[:, 1], px[:, 0]])
-    if not pts:
-        return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+    near = [np.argsort(np.linalg.norm(centres - c, axis=1))[1 : neighbours + 1].tolist() for c in centres]
+    pairs = [(i, j) for i in range(len(images)) for j in near[i] if not (j < i and i in near[j])]  # each pair once
+    empty = np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+
+    def triangulate(pair: Tuple[int, int]) -> Tuple[np.ndarray, np.ndarray]:
+        i, j = pair
+        (xi, di), (xj, dj) = feats[i], feats[j]
+        if di is None or dj is None or len(di) < 2 or len(dj) < 2:
+            return empty
+        good = [m for m, n in cv2.BFMatcher(cv2.NORM_L2).knnMatch(di, dj, k=2) if m.distance < ratio * n.distance]
+        if not good:
+            return empty
+        a = xi[[m.queryIdx for m in good]]
+        b = xj[[m.trainIdx for m in good]]
+        P = [Ks[k] @ w2cs[k][:3] for k in (i, j)]
+        X = cv2.triangulatePoints(P[0], P[1], a.T, b.T)
+        X = (X[:3] / X[3]).T
+        ok = np.ones(len(X), bool)
+        for k, x in ((i, a), (j, b)):
+            c = X @ w2cs[k][:3, :3].T + w2cs[k][:3, 3]
+            uv = (c @ Ks[k].T)[:, :2] / np.maximum(c[:, 2:], 1e-12)
+            ok &= (c[:, 2] > 0) & (np.linalg.norm(uv - x, axis=1) < max_error)
+        ri, rj = X - centres[i], X - centres[j]
+        cos = (ri * rj).sum(1) / (np.linalg.norm(ri, axis=1) * np.linalg.norm(rj, axis=1) + 1e-12)
+        ok &= cos < np.cos(np.radians(min_angle))
+        px = np.clip(a[ok] - 0.5, 0, [images[i].shape[1] - 1, images[i].shape[0] - 1]).astype(int)
+        return X[ok], images[i][px[:, 1], px[:, 0]]
+
+    with ThreadPoolExecutor(IMAGE_THREADS) as pool:
+        feats = list(pool.map(detect, images))
+        pts, cols = zip(empty, *pool.map(triangulate, pairs))
     return np.concatenate(pts), np.concatenate(cols).astype(np.uint8)
