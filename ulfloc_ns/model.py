@@ -129,9 +129,7 @@ class UlflocModel(SplatfactoModel):
         render_mode: Literal["RGB", "RGB+ED"] = "RGB+ED",
         sh_degree: Optional[int] = None,
     ):
-        """`ulfloc_ns.render.gaussians.render_gaussians` of the model's Gaussians (see there). The views go
-        to the model's device: nerfstudio's `Cameras.get_intrinsics_matrices` builds Ks on the CPU."""
-        viewmats, Ks = viewmats.to(self.device), Ks.to(self.device)
+        """`ulfloc_ns.render.gaussians.render_gaussians` of the model's Gaussians (see there)."""
         return render_gaussians(self.gauss_params, viewmats, Ks, width, height, render_mode, sh_degree,
                                 self.config.rasterize_mode, self.config.rasterizer, self.strategy.absgrad)
 

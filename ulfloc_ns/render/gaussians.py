@@ -46,7 +46,9 @@ def render_gaussians(
 
     Args:
         params: the raw parameters of `PARAMS`; their SH degree follows from features_rest.
-        viewmats: [C,4,4] OpenCV world-to-camera in the model's (nerfstudio) frame. Ks: [C,3,3].
+        viewmats: [C,4,4] OpenCV world-to-camera in the model's (nerfstudio) frame. Ks: [C,3,3]. Both go
+            to the Gaussians' device (gsplat takes only CUDA tensors; nerfstudio's
+            `Cameras.get_intrinsics_matrices` builds Ks on the CPU).
         sh_degree: SH degree to evaluate (default: all of the features').
     Returns:
         render [C,H,W,3 or 4] (RGB, then expected z-depth), alpha [C,H,W,1], meta.
@@ -57,6 +59,7 @@ def render_gaussians(
         sh = degree if sh_degree is None else sh_degree
     else:
         colors, sh = torch.sigmoid(colors).squeeze(1), None
+    viewmats, Ks = viewmats.to(params["means"].device), Ks.to(params["means"].device)
     return rasterize(
         means=params["means"],
         quats=params["quats"],
