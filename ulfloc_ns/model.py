@@ -7,14 +7,19 @@ Departures from `SplatfactoModel` (nerfstudio 1.1.5), and why:
   `ULFLOC_RASTERIZER`).
 - LPIPS is optional (`use_lpips`, off): torchmetrics downloads AlexNet weights to build it, and neither
   users' offline machines nor ours can. Without it, eval reports lpips as NaN, never a fake 0.
-- Initial scales come from a torch kNN (no scikit-learn), seed colours from the dataparser's points.
+- Initial scales come from `common.blocks.knn` (scipy's k-d tree on the CPU, no scikit-learn), seed colours
+  from the dataparser's points.
 - Bilateral grid and crop-box rendering of splatfacto are not supported (not needed for localization).
+- The training step avoids host syncs and small ops that splatfacto's makes (the same values): gsplat's
+  running statistics accumulated densely (`DenseStatsStrategy`), a training view's K and size
+  remembered, training PSNR without torchmetrics' stateful metric. On a GPU the loop is bound
+  by the CPU's issuing of kernels (session 28: the GPU busy a fifth of the time).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, List, Literal, Optional, Type, Union
+from typing import Any, Dict, List, Literal, Optional, Tuple, Type, Union
 
 import torch
 from gsplat.strategy import DefaultStrategy
@@ -60,6 +65,30 @@ class _NoLPIPS(torch.nn.Module):
         return torch.tensor(float("nan"))
 
 
+class DenseStatsStrategy(DefaultStrategy):
+    """gsplat's DefaultStrategy with its running statistics (image-plane gradient norms, visibility
+    counts, screen radii) accumulated densely over all Gaussians: the same values, without the boolean
+    indexing of every visible Gaussian (three device-to-host syncs on every training step until
+    `refine_stop_iter`)."""
+
+    def _update_state(self, params: Dict[str, Tensor], state: Dict[str, Any], info: Dict[str, Any],
+                      packed: bool = False) -> None:
+        if packed:
+            return super()._update_state(params, state, info, packed)
+        grads = getattr(info[self.key_for_gradient], "absgrad" if self.absgrad else "grad").clone()  # [C,N,2]
+        grads[..., 0] *= info["width"] / 2.0 * info["n_cameras"]
+        grads[..., 1] *= info["height"] / 2.0 * info["n_cameras"]
+        for key in ("grad2d", "count", "radii")[: 3 if self.refine_scale2d_stop_iter > 0 else 2]:
+            if state[key] is None:
+                state[key] = torch.zeros(len(params["means"]), device=grads.device)
+        sel = (info["radii"] > 0.0).all(dim=-1)  # [C,N]
+        state["grad2d"] += torch.where(sel, grads.norm(dim=-1), 0.0).sum(0)
+        state["count"] += sel.sum(0)
+        if self.refine_scale2d_stop_iter > 0:  # the largest over the cameras (gsplat: the last one written)
+            radii = torch.where(sel, info["radii"].max(dim=-1).values, 0).amax(0)
+            torch.maximum(state["radii"], radii / float(max(info["width"], info["height"])), out=state["radii"])
+
+
 class UlflocModel(SplatfactoModel):
     config: UlflocModelConfig
 
@@ -101,7 +130,8 @@ class UlflocModel(SplatfactoModel):
         if self.config.use_bilateral_grid:
             raise UserError("--pipeline.model.use-bilateral-grid: ulfloc does not support the bilateral grid")
         self.background_color = eval_background(self.config.background_color)
-        self.strategy = DefaultStrategy(
+        self._views: Dict[Tuple[int, float], Tuple[Tensor, int, int]] = {}  # (training view, scale) -> K, W, H
+        self.strategy = DenseStatsStrategy(
             prune_opa=self.config.cull_alpha_thresh,
             grow_grad2d=self.config.densify_grad_thresh,
             grow_scale3d=self.config.densify_size_thresh,
@@ -139,11 +169,7 @@ class UlflocModel(SplatfactoModel):
             c2w = self.camera_optimizer.apply_to_camera(camera)
         else:
             c2w = camera.camera_to_worlds
-        scale = self._get_downscale_factor()
-        camera.rescale_output_resolution(1 / scale)
-        K = camera.get_intrinsics_matrices()
-        W, H = int(camera.width.item()), int(camera.height.item())
-        camera.rescale_output_resolution(scale)
+        K, W, H = self._intrinsics(camera, 1 / self._get_downscale_factor())
         self.last_size = (H, W)
         render_mode = "RGB+ED" if self.config.output_depth_during_training or not self.training else "RGB"
         sh = min(self.step // self.config.sh_degree_interval, self.config.sh_degree)
@@ -158,6 +184,32 @@ class UlflocModel(SplatfactoModel):
         if not self.training:
             background = background.expand(H, W, 3)
         return {"rgb": rgb.squeeze(0), "depth": depth, "accumulation": alpha.squeeze(0), "background": background}
+
+    def _intrinsics(self, camera: Cameras, s: float) -> Tuple[Tensor, int, int]:
+        """K [1,3,3], W and H of a one-camera `camera` at `s` times its resolution: what splatfacto gets
+        from `rescale_output_resolution(s)`, `get_intrinsics_matrices()` and `width.item()`, remembered
+        for a training view after its first step (on a GPU: no ops, and not the two host syncs of reading
+        the size back; the viewer's cam_idx changes size, so only training views are remembered)."""
+        key = ((camera.metadata or {}).get("cam_idx"), s) if self.training else (None, s)
+        if key in self._views:
+            return self._views[key]
+        fx, fy, cx, cy = (getattr(camera, a).reshape(1) * s for a in ("fx", "fy", "cx", "cy"))
+        zero, one = torch.zeros_like(fx), torch.ones_like(fx)
+        K = torch.stack([fx, zero, cx, zero, fy, cy, zero, zero, one], -1).view(1, 3, 3)
+        W, H = (torch.cat([camera.width.reshape(1), camera.height.reshape(1)]).cpu() * s).to(torch.int64).tolist()
+        if key[0] is not None:  # nerfstudio's float32 product, truncated, as above
+            self._views[key] = K, W, H
+        return K, W, H
+
+    def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
+        """In training (logged every few steps, computed every step) PSNR directly, not through
+        torchmetrics' stateful metric (some 40 ops a step); evaluation as splatfacto's."""
+        if not self.training or self.config.color_corrected_metrics:
+            return super().get_metrics_dict(outputs, batch)
+        gt = self.composite_with_background(self.get_gt_img(batch["image"]), outputs["background"])
+        metrics = {"psnr": -10 * torch.log10(torch.mean((outputs["rgb"] - gt) ** 2)), "gaussian_count": self.num_points}
+        self.camera_optimizer.get_metrics_dict(metrics)
+        return metrics
 
     def get_training_callbacks(self, attrs: TrainingCallbackAttributes) -> List[TrainingCallback]:
         cbs = super().get_training_callbacks(attrs)

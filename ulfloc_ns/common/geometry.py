@@ -13,7 +13,7 @@ from torch import Tensor
 
 def opengl_c2w_to_viewmat(c2w: Tensor) -> Tensor:
     """[...,3,4] OpenGL camera-to-world -> [...,4,4] OpenCV world-to-camera."""
-    R = c2w[..., :3, :3] * c2w.new_tensor([1.0, -1.0, -1.0])
+    R = torch.cat([c2w[..., :3, :1], -c2w[..., :3, 1:3]], -1)  # y and z flipped (no host-to-device copy)
     t = c2w[..., :3, 3:4]
     view = torch.zeros(c2w.shape[:-2] + (4, 4), dtype=c2w.dtype, device=c2w.device)
     view[..., :3, :3] = R.transpose(-1, -2)

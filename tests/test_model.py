@@ -1,0 +1,46 @@
+"""The `ulfloc` model's shortcuts in the training step give what splatfacto and gsplat compute."""
+
+import pytest
+import torch
+from gsplat.strategy import DefaultStrategy
+
+from ulfloc_ns.model import DenseStatsStrategy
+
+
+@pytest.mark.parametrize("absgrad", [False, True])
+def test_dense_statistics_equal_gsplat_s(absgrad):
+    """Gradient norms, visibility counts and screen radii of one camera per step, bit for bit."""
+    g = torch.Generator().manual_seed(0)
+    n = 500
+    params = {"means": torch.zeros(n, 3)}
+    ours, theirs = (cls(refine_scale2d_stop_iter=1000, absgrad=absgrad) for cls in (DenseStatsStrategy, DefaultStrategy))
+    states = ours.initialize_state(), theirs.initialize_state()
+    for _ in range(3):
+        radii = torch.randint(0, 6, (1, n, 2), generator=g, dtype=torch.int32)  # a 0 in either axis: not visible
+        means2d = torch.randn(1, n, 2, generator=g).requires_grad_()
+        (means2d * torch.randn(1, n, 2, generator=g)).sum().backward()
+        means2d.absgrad = means2d.grad.abs() * 2
+        info = {"width": 160, "height": 120, "n_cameras": 1, "radii": radii, "gaussian_ids": None, "means2d": means2d}
+        for strategy, state in zip((ours, theirs), states):
+            strategy._update_state(params, state, info)
+    for key in ("grad2d", "count", "radii"):
+        assert torch.equal(states[0][key], states[1][key]), key
+    assert 0 < int((states[0]["count"] == 0).sum()) < n  # some Gaussians never visible, most seen
+
+
+def test_training_view_intrinsics_equal_splatfacto_s(trained):
+    """K and size at each resolution scale, as rescale_output_resolution + get_intrinsics_matrices give
+    them, from the first sight of a view (read off the camera) and later ones (remembered)."""
+    model = trained[0].pipeline.model
+    cameras = trained[0].pipeline.datamanager.train_cameras
+    model.train()
+    for s in (1.0, 0.5, 1 / 3, 0.3):
+        for _ in range(2):
+            camera = cameras[2:3]
+            camera.metadata = {"cam_idx": 2}
+            K, W, H = model._intrinsics(camera, s)
+            ref = cameras[2:3]
+            ref.rescale_output_resolution(s)
+            assert torch.equal(K, ref.get_intrinsics_matrices()), s
+            assert (W, H) == (int(ref.width.item()), int(ref.height.item())), s
+    assert (2, 0.3) in model._views
