@@ -196,8 +196,9 @@ class UlflocModel(SplatfactoModel):
         fx, fy, cx, cy = (getattr(camera, a).reshape(1) * s for a in ("fx", "fy", "cx", "cy"))
         zero, one = torch.zeros_like(fx), torch.ones_like(fx)
         K = torch.stack([fx, zero, cx, zero, fy, cy, zero, zero, one], -1).view(1, 3, 3)
-        W, H = (torch.cat([camera.width.reshape(1), camera.height.reshape(1)]).cpu() * s).to(torch.int64).tolist()
-        if key[0] is not None:  # nerfstudio's float32 product, truncated, as above
+        size = torch.cat([camera.width.reshape(1), camera.height.reshape(1)]).cpu()
+        W, H = (size * s).to(torch.int64).tolist()  # nerfstudio's float32 product, truncated
+        if key[0] is not None:
             self._views[key] = K, W, H
         return K, W, H
 
