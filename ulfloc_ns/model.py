@@ -39,7 +39,7 @@ from .render import Backend
 from .render.gaussians import eval_background, render_gaussians
 from .common.blocks import knn
 from .common.errors import UserError
-from .common.geometry import opengl_c2w_to_viewmat
+from .common.geometry import opengl_c2w_to_viewmat, scale_intrinsics
 
 
 @dataclass
@@ -193,9 +193,7 @@ class UlflocModel(SplatfactoModel):
         key = ((camera.metadata or {}).get("cam_idx"), s) if self.training else (None, s)
         if key in self._views:
             return self._views[key]
-        fx, fy, cx, cy = (getattr(camera, a).reshape(1) * s for a in ("fx", "fy", "cx", "cy"))
-        zero, one = torch.zeros_like(fx), torch.ones_like(fx)
-        K = torch.stack([fx, zero, cx, zero, fy, cy, zero, zero, one], -1).view(1, 3, 3)
+        K = scale_intrinsics(camera.get_intrinsics_matrices(), s, s)
         size = torch.cat([camera.width.reshape(1), camera.height.reshape(1)]).cpu()
         W, H = (size * s).to(torch.int64).tolist()  # nerfstudio's float32 product, truncated
         if key[0] is not None:

@@ -62,8 +62,9 @@ def _knn_blocks(points: Tensor, queries: Tensor, k: int, exclude_self: bool,
 
 
 def _knn_tree(points: Tensor, queries: Tensor, k: int, exclude_self: bool) -> Tuple[Tensor, Tensor]:
-    """`knn` through scipy's k-d tree, in float64: on a 2-core CPU 0.28 s where the blocks took 35 s for
-    K.C.'s 20,000 seeds x 32 of 373k Gaussians (cdist's float32 matrix trick also misplaced 0.06 % of them)."""
+    """`knn` through scipy's k-d tree, in float64: on a 2-core CPU 0.30 s where the blocks took 33 s for
+    20,000 queries x 32 of 373k points, K.C.'s sizes (docs/benchmarks.md, session 30; 0.13 % of the
+    indices differ, near ties that cdist's float32 matrix trick orders by its rounding)."""
     from scipy.spatial import cKDTree
 
     n = k + int(exclude_self)

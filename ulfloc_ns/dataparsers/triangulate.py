@@ -33,8 +33,7 @@ def triangulate_pairs(images: List[np.ndarray], Ks: List[np.ndarray], w2cs: List
     pairs = [(i, j) for i in range(len(images)) for j in near[i] if not (j < i and i in near[j])]  # each pair once
     empty = np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
 
-    def triangulate(pair: Tuple[int, int]) -> Tuple[np.ndarray, np.ndarray]:
-        i, j = pair
+    def triangulate(i: int, j: int, feats: List[Tuple[np.ndarray, Optional[np.ndarray]]]) -> Tuple[np.ndarray, np.ndarray]:
         (xi, di), (xj, dj) = feats[i], feats[j]
         if di is None or dj is None or len(di) < 2 or len(dj) < 2:
             return empty
@@ -59,5 +58,5 @@ def triangulate_pairs(images: List[np.ndarray], Ks: List[np.ndarray], w2cs: List
 
     with ThreadPoolExecutor(IMAGE_THREADS) as pool:
         feats = list(pool.map(detect, images))
-        pts, cols = zip(empty, *pool.map(triangulate, pairs))
+        pts, cols = zip(empty, *pool.map(lambda p: triangulate(*p, feats), pairs))
     return np.concatenate(pts), np.concatenate(cols).astype(np.uint8)
