@@ -8,7 +8,7 @@
 #    paper's pipeline, each x 1/4/16 workers, with and without a CUDA stream per worker; peak memory, GPU
 #    busy fraction) and stock splatfacto's training speed beside ulfloc's and ulfloc's in splatfacto's
 #    classic rasterize mode (3,000 iterations each, then 300 of each under cProfile), and the ops and host
-#    syncs of 50 ulfloc iterations (scripts/train_ops.py);
+#    syncs of 50 ulfloc iterations and of 8 fox queries (scripts/op_counts.py);
 # 2. `ns-localize demo` on the GPU (3,000 steps); 3. on fox and on the real 7-Scenes redkitchen subset
 #    (.data/redkitchen, from scripts/slim_7scenes.py): the method, the same without the reference-view
 #    refinement, the fast path (only that stage after the coarse pose) and the paper's pipeline, then the
@@ -24,9 +24,11 @@ if [ "${BENCH:-full}" = quick ]; then  # a device budget of minutes: #15's pipel
     --throughput-workers 4 16 --throughput-queries 32 --no-throughput-paper --out .bench/quick \
     --steps "${FOX_STEPS:-1000}" --scene-units posed-colmap-data --data .data/fox2 --cache-dir .bench/cache-quick
   stamp quick
-  python3 scripts/train_ops.py --data .data/fox2 --warmup-steps 120 --steps 50 --out .bench/train_ops.json \
+  python3 scripts/op_counts.py localize --config "$(ls .bench/quick/runs/ulfloc/ulfloc/*/config.yml | head -1)" \
+    --landmarks .bench/quick/landmarks/kc-gwff.pt --out .bench/localize_ops.json > .bench/localize_ops.log 2>&1
+  python3 scripts/op_counts.py train --data .data/fox2 --warmup-steps 120 --steps 50 --out .bench/train_ops.json \
     --runs .bench/ops-runs > .bench/train_ops.log 2>&1
-  stamp train_ops
+  stamp op_counts
   touch .bench/DONE
   exit
 fi
@@ -45,9 +47,12 @@ python3 scripts/benchmark.py --stages throughput "${FOX[@]}"
 stamp fox_throughput
 python3 scripts/benchmark.py --stages train-speed "${FOX[@]}"
 stamp train_speed
-[ -f .bench/train_ops.json ] || python3 scripts/train_ops.py --data .data/fox2 --warmup-steps 120 --steps 50 \
+[ -f .bench/train_ops.json ] || python3 scripts/op_counts.py train --data .data/fox2 --warmup-steps 120 --steps 50 \
   --out .bench/train_ops.json --runs .bench/ops-runs > .bench/train_ops.log 2>&1
-stamp train_ops
+[ -f .bench/localize_ops.json ] || python3 scripts/op_counts.py localize --config \
+  "$(ls .bench/fox/runs/ulfloc/ulfloc/*/config.yml | head -1)" --landmarks .bench/fox/landmarks/kc-gwff.pt \
+  --out .bench/localize_ops.json > .bench/localize_ops.log 2>&1
+stamp op_counts
 [ -f .bench/demo/localization/summary.json ] || python3 -m ulfloc_ns.scripts.localize demo \
   --output-dir .bench/demo > .bench/demo.log 2>&1
 stamp demo

@@ -125,7 +125,7 @@ def _level(rgb: Tensor, depth: Tensor, alpha: Tensor, pyramid: List[Tensor], K: 
     xs, ys, z, colours, fit = _usable(rgb, depth, alpha, lvl, cfg)
     Kl = scale_intrinsics(K, 0.5**lvl, 0.5**lvl)
     uv1 = torch.stack([xs + 0.5, ys + 0.5, torch.ones_like(z)], -1)
-    points = (uv1 @ torch.linalg.inv(Kl).T) * z[:, None]
+    points = (uv1 @ torch.linalg.inv_ex(Kl).inverse.T) * z[:, None]  # inv_ex: no check that waits for a GPU
     h, w = pyramid[lvl].shape[-2:]
     half = Kl.new_tensor([w / 2, h / 2])
     return _Level(points, colours, fit, pyramid[lvl], Kl.diagonal()[:2], Kl[:2, 2] - half, half, half - 0.5, 2.0**lvl)

@@ -115,11 +115,9 @@ def dual_softmax_mnn(a: Tensor, b: Tensor, temperature: float, threshold: float,
     first = torch.full_like(lse_col, N, dtype=torch.long).scatter_reduce_(
         1, best_col, torch.where(mutual, rows, N), "amin")
     mutual &= torch.gather(first, 1, best_col) == rows
-    bi, ri = torch.nonzero(mutual, as_tuple=True)
-    ci = best_col[bi, ri]
-    conf = torch.exp(2 * s_best[bi, ri] - lse_row[bi, ri] - lse_col[bi, ci])
-    keep = conf > threshold
-    return bi[keep], ri[keep], ci[keep]
+    conf = torch.exp(2 * s_best - lse_row - torch.gather(lse_col, 1, best_col))  # [B,N], of each row's best pair
+    bi, ri = torch.nonzero(mutual & (conf > threshold), as_tuple=True)  # the one wait for a GPU
+    return bi, ri, best_col[bi, ri]
 
 
 def dense_matches(fq_raw: Tensor, fr_raw: Tensor, render_alpha: Tensor, cfg: DenseMatchConfig,
@@ -147,6 +145,7 @@ def dense_matches(fq_raw: Tensor, fr_raw: Tensor, render_alpha: Tensor, cfg: Den
     if cfg.use_lgcv and len(iq):
         keep = lgcv((cell(iq) + 0.5) * scale, (cell(ir) + 0.5) * scale, cfg.lgcv_k, cfg.lgcv_tau_a, cfg.lgcv_tau_s,
                     cfg.lgcv_min_support, cfg.lgcv_radius)
+        keep = torch.nonzero(keep)[:, 0]
         iq, ir = iq[keep], ir[keep]
     stats["after_lgcv"] = len(iq)
     mode = cfg.fine if cfg.fine != "auto" else ("learned" if extractor.has_learned_fine else "window")
@@ -154,7 +153,7 @@ def dense_matches(fq_raw: Tensor, fr_raw: Tensor, render_alpha: Tensor, cfg: Den
         return (cell(iq) + 0.5) * scale, (cell(ir) + 0.5) * scale, stats
     if mode == "learned":
         offsets, conf = extractor.fine_offsets(fq_raw.reshape(D, -1).T[iq], fr_raw.reshape(D, -1).T[ir])
-        ok = conf > cfg.fine_confidence
+        ok = torch.nonzero(conf > cfg.fine_confidence)[:, 0]
         px = scale / 8  # working pixels per 1/8-map pixel / 8
         # The render point is the cell's pixel 3 (centre 3.5), the query point the soft-argmax bin's centre:
         # matching an image with itself shifted by known sub-pixel amounts, this convention's mean error is
@@ -192,7 +191,8 @@ def lift(pixels: Tensor, depth: Tensor, alpha: Tensor, K: Tensor, viewmat: Tenso
     ix, iy = pixels[:, 0].long().clamp(0, W - 1), pixels[:, 1].long().clamp(0, H - 1)
     z, a = depth[iy, ix], alpha[iy, ix]
     ok = (a >= min_alpha) & (z > 0) & torch.isfinite(z)
-    uv1 = torch.cat([pixels[ok], torch.ones_like(pixels[ok, :1])], -1)
-    cam = (uv1 @ torch.linalg.inv(K).T) * z[ok, None]
-    c2w = torch.linalg.inv(viewmat)
+    idx = torch.nonzero(ok)[:, 0]  # the one wait for the device (inv_ex: no check that would wait)
+    uv1 = torch.cat([pixels[idx], torch.ones_like(pixels[idx, :1])], -1)
+    cam = (uv1 @ torch.linalg.inv_ex(K).inverse.T) * z[idx, None]
+    c2w = torch.linalg.inv_ex(viewmat).inverse
     return cam @ c2w[:3, :3].T + c2w[:3, 3], ok

@@ -92,7 +92,8 @@ def sift(image: np.ndarray, long_edge: int, n: int) -> Tuple[np.ndarray, torch.T
 
 def ratio_matches(a: torch.Tensor, b: torch.Tensor, ratio: float) -> Tuple[np.ndarray, np.ndarray]:
     """Mutual nearest neighbours of unit descriptors a [N,D], b [M,D] that pass Lowe's ratio test (the
-    similarities in blocks of rows)."""
+    similarities in blocks of rows), read back in one copy (on a GPU each boolean indexing and copy would
+    wait for the device)."""
     if len(a) < 2 or len(b) < 2:
         return np.zeros(0, int), np.zeros(0, int)
     a, b = a.float(), b.float()
@@ -102,10 +103,10 @@ def ratio_matches(a: torch.Tensor, b: torch.Tensor, ratio: float) -> Tuple[np.nd
         top_sim[rows], top[rows] = sim.topk(2, dim=1)
         cols.update(rows, sim)
     dist = torch.sqrt((2 - 2 * top_sim).clamp(min=0))
-    ia = torch.nonzero(dist[:, 0] < ratio * dist[:, 1])[:, 0]
-    ib = top[ia, 0]
-    mutual = cols.arg[ib] == ia
-    return ia[mutual].cpu().numpy(), ib[mutual].cpu().numpy()
+    keep = (dist[:, 0] < ratio * dist[:, 1]) & (cols.arg[top[:, 0]] == torch.arange(len(a), device=a.device))
+    keep, ib = torch.stack([keep.long(), top[:, 0]]).cpu().numpy()
+    ia = np.flatnonzero(keep)
+    return ia, ib[ia]
 
 
 @dataclass
