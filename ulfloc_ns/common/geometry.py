@@ -10,6 +10,8 @@ import torch.nn.functional as F
 from scipy.spatial.transform import Rotation
 from torch import Tensor
 
+from .device import small_tensor
+
 
 def opengl_c2w_to_viewmat(c2w: Tensor) -> Tensor:
     """[...,3,4] OpenGL camera-to-world -> [...,4,4] OpenCV world-to-camera."""
@@ -84,7 +86,7 @@ def sample_map(fmap: Tensor, uv: Tensor, image_size: Tuple[int, int]) -> Tensor:
 
 def scale_intrinsics(K: Tensor, sx: float, sy: float) -> Tensor:
     """Intrinsics of the same camera after resizing the image by (sx, sy); pixel centres stay at +0.5."""
-    S = K.new_tensor([[sx, 0, 0], [0, sy, 0], [0, 0, 1.0]])
+    S = small_tensor([[sx, 0, 0], [0, sy, 0], [0, 0, 1.0]], K, K.dtype)
     return S @ K
 
 

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from PIL import Image
 
+from .device import to_device
 from .errors import UserError
 
 
@@ -62,4 +63,4 @@ def read_mask(path: Path) -> np.ndarray:
 
 def image_tensor(image: np.ndarray, device: str | torch.device) -> torch.Tensor:
     """[3,H,W] float in [0,1] on `device`, of an [H,W,3] uint8 image (as `read_image` gives)."""
-    return torch.from_numpy(image).to(device).permute(2, 0, 1).float() / 255.0
+    return to_device(torch.from_numpy(image), device).permute(2, 0, 1).float() / 255.0

@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ..common.device import small_tensor
 from ..common.geometry import sample_map
 
 
@@ -53,7 +54,7 @@ class Extractor(torch.nn.Module):
         resized = resize_long_edge(image[None], long_edge)[0]
         kp = self.detect(resized)
         h, w = resized.shape[-2:]
-        kp.keypoints = kp.keypoints * kp.keypoints.new_tensor([W / w, H / h])
+        kp.keypoints = kp.keypoints * small_tensor([W / w, H / h], kp.keypoints, kp.keypoints.dtype)
         return kp
 
     def dense_resized(self, image: Tensor, long_edge: Optional[int]) -> Tensor:

@@ -13,6 +13,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
+from ..common.device import small_tensor
 from ..common.errors import UserError
 from .base import Extractor, Keypoints, nms_topk, sample_descriptors
 
@@ -77,5 +78,5 @@ class SuperPoint(Extractor):
         h8, w8 = semi.shape[-2:]
         heat = F.softmax(semi, 1)[0, :64].reshape(8, 8, h8, w8).permute(2, 0, 3, 1).reshape(h8 * 8, w8 * 8)
         idx, scores = nms_topk(heat, self.nms_radius, self.threshold, self.max_keypoints, self.border)
-        kpts = (idx.float() + 0.5) * torch.tensor([W / (w8 * 8), H / (h8 * 8)], device=idx.device)
+        kpts = (idx.float() + 0.5) * small_tensor([W / (w8 * 8), H / (h8 * 8)], idx)
         return Keypoints(kpts, scores, sample_descriptors(F.normalize(desc[0], dim=0), kpts, (W, H)), desc[0])

@@ -8,6 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ..common.device import small_tensor
 from .base import Extractor, Keypoints, nms_topk, sample_descriptors
 
 
@@ -66,6 +67,6 @@ class XFeat(Extractor):
         scores = heat[idx[:, 1], idx[:, 0]] * rel[idx[:, 1], idx[:, 0]]
         order = torch.argsort(scores, descending=True)[: self.max_keypoints]
         idx, scores = idx[order], scores[order]
-        kpts = (idx.float() + 0.5) * torch.tensor([W / (w8 * 8), H / (h8 * 8)], device=idx.device)
+        kpts = (idx.float() + 0.5) * small_tensor([W / (w8 * 8), H / (h8 * 8)], idx)
         desc = sample_descriptors(F.normalize(feats[0], dim=0), kpts, (W, H))
         return Keypoints(kpts, scores, desc, feats[0])

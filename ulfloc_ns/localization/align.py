@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ..common.device import to_device
 from ..common.geometry import scale_intrinsics
 
 Render = Callable[[Tensor], Tuple[Tensor, Tensor, Tensor]]
@@ -149,7 +150,7 @@ class _Params:
 
     def packed(self, device: torch.device) -> Tensor:
         """[18]: R row-major, t, gain, bias (float32 on `device`, one copy)."""
-        return torch.from_numpy(np.concatenate([self.R.ravel(), self.t, self.gain, self.bias]).astype(np.float32)).to(device)
+        return to_device(torch.from_numpy(np.concatenate([self.R.ravel(), self.t, self.gain, self.bias]).astype(np.float32)), device)
 
 
 def _project(points: Tensor, P: Tensor, lv: _Level, margin: float = 0.0) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
@@ -303,7 +304,7 @@ def solve(rgb: Tensor, depth: Tensor, alpha: Tensor, pyramid: List[Tensor], K: T
         levels.append(s)
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = p.R, p.t
-    step = torch.from_numpy(T).float().to(rgb.device)
+    step = to_device(torch.from_numpy(T).float(), rgb.device)
     d = [_project(lv.points, q.packed(rgb.device), lv)[3] for q in (p, _Params())]
     moved = float((d[0] - d[1]).norm(dim=-1).mean())
     return step, {"levels": levels, "moved_px": moved, "gain": p.gain.tolist(), "bias": p.bias.tolist()}

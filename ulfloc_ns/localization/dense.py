@@ -22,6 +22,7 @@ from torch import Tensor
 
 from ..features import Extractor
 from ..common.blocks import block_rows
+from ..common.device import small_tensor
 from .lgcv import lgcv
 
 
@@ -141,7 +142,7 @@ def dense_matches(fq_raw: Tensor, fr_raw: Tensor, render_alpha: Tensor, cfg: Den
     ir = covered[ir]
     stats = {"coarse_matches": len(iq)}
     cell = lambda i: torch.stack([(i % w).float(), (i // w).float()], -1)  # noqa: E731
-    scale = torch.tensor([sx, sy], device=fq.device)
+    scale = small_tensor([sx, sy], fq)
     if cfg.use_lgcv and len(iq):
         keep = lgcv((cell(iq) + 0.5) * scale, (cell(ir) + 0.5) * scale, cfg.lgcv_k, cfg.lgcv_tau_a, cfg.lgcv_tau_s,
                     cfg.lgcv_min_support, cfg.lgcv_radius)
@@ -172,9 +173,9 @@ def dense_matches(fq_raw: Tensor, fr_raw: Tensor, render_alpha: Tensor, cfg: Den
 
     b, pq, pr = dual_softmax_mnn(windows(up(fq), iq), windows(up(fr), ir), cfg.temperature, cfg.fine_threshold)
     off = lambda p: torch.stack([(p % wx).float(), (p // wx).float()], -1)  # noqa: E731
-    win = torch.tensor([wx, wy], device=fq.device, dtype=torch.float32)
-    q_px = (cell(iq[b]) * win + off(pq) + 0.5) * torch.tensor([sx / wx, sy / wy], device=fq.device)
-    r_px = (cell(ir[b]) * win + off(pr) + 0.5) * torch.tensor([sx / wx, sy / wy], device=fq.device)
+    win, step = small_tensor([wx, wy], fq), small_tensor([sx / wx, sy / wy], fq)
+    q_px = (cell(iq[b]) * win + off(pq) + 0.5) * step
+    r_px = (cell(ir[b]) * win + off(pr) + 0.5) * step
     stats["fine_matches"] = len(q_px)
     return q_px, r_px, stats
 

@@ -31,6 +31,7 @@ import pycolmap
 import torch
 
 from ..common.blocks import ColumnArgmax, similarity_blocks
+from ..common.device import to_device
 from ..common.errors import UserError
 from ..common.queries import Query
 from .pnp import msac_cost, reprojection_errors, solve_pnp
@@ -167,7 +168,7 @@ class References:
         try:
             image, K = self.views[i].load()
             xy, desc = sift(image, self.cfg.long_edge, self.cfg.features)
-            feats = (xy, desc.to(self.device), K)
+            feats = (xy, to_device(desc, self.device), K)
             if feats[1].is_cuda:  # the copy is queued on this thread's stream; other workers' streams read the cache
                 torch.cuda.current_stream(feats[1].device).synchronize()
         except UserError:
@@ -191,7 +192,7 @@ class References:
         """A query's SIFT keypoints [N,2] and descriptors [N,128] (on the matching device), of an [H,W,3]
         uint8 image: computed once for every `refine` of that query."""
         xy, desc = sift(image, self.cfg.long_edge, self.cfg.features)
-        return xy, desc.to(self.device)
+        return xy, to_device(desc, self.device)
 
     def match(self, pose: np.ndarray, query: Tuple[np.ndarray, torch.Tensor]) -> ViewMatches:
         """Matches of a query's `query_features` with the `views` training views nearest `pose` (dataset w2c)."""

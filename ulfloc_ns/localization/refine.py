@@ -29,6 +29,7 @@ import torch
 import torch.nn.functional as F
 
 from ..features import Extractor
+from ..common.device import to_device
 from ..common.geometry import SimilarityTransform, nearest_rotation, pose_error, scale_intrinsics
 from ..common.timing import Stopwatch
 from .align import AlignConfig, align
@@ -112,7 +113,7 @@ class Refiner:
         """The map seen from `pose` (dataset w2c) with pinhole K at W x H: RGB [3,H,W] on a grey
         background, depth [H,W] (model units), alpha [H,W], and the model-frame viewmat [4,4]. The
         render is kept in `renders` when given (and taken from there when it is already in it)."""
-        view = self.frame.viewmat_to_model(torch.from_numpy(pose)).float().to(self.extractor.device)
+        view = to_device(self.frame.viewmat_to_model(torch.from_numpy(pose)).float(), self.extractor.device)
         return (*self.render_view(view, torch.as_tensor(K).float(), W, H, renders, keep=True), view)
 
     def render_view(self, view: torch.Tensor, K: torch.Tensor, W: int, H: int, renders: Optional[Renders] = None,
@@ -123,7 +124,7 @@ class Refiner:
         if key is not None and key in renders:
             return renders[key]
         with torch.no_grad():
-            render, alpha, _ = self.model.render(view[None], K.to(view.device)[None], W, H, "RGB+ED")
+            render, alpha, _ = self.model.render(view[None], to_device(K, view.device)[None], W, H, "RGB+ED")
         rgb = (render[0, ..., :3] + (1 - alpha[0]) * self.cfg.background).clamp(0, 1).permute(2, 0, 1)
         out = rgb, render[0, ..., 3], alpha[0, ..., 0]
         if keep and key is not None:
@@ -148,7 +149,7 @@ class Refiner:
             fr = self.extractor.dense(rgb[None], raw=True)[0]
         with watch("match"):
             q_px, r_px, stats = dense_matches(fq, fr, alpha, self.cfg.dense, self.extractor)
-            X, ok = lift(r_px.double(), depth.double(), alpha.double(), Kw.double().to(dev), view.double(),
+            X, ok = lift(r_px.double(), depth.double(), alpha.double(), to_device(Kw.double(), dev), view.double(),
                          self.cfg.dense.min_alpha)
             p3d = self.frame.points_to_dataset(X.cpu()).numpy()
             p2d = (q_px[ok].double().cpu() * torch.tensor([W / Ww, H / Hw], dtype=torch.float64)).numpy()
@@ -209,8 +210,8 @@ class Refiner:
             # aligning at its size shares its renders of the starts
             Wa, Ha = Ww, Hw
         query = image if (Wa, Ha) == (W, H) else F.interpolate(image[None], (Ha, Wa), mode="area")[0]
-        Ka = scale_intrinsics(torch.from_numpy(K), Wa / W, Ha / H).float().to(image.device)
-        views = [self.frame.viewmat_to_model(torch.from_numpy(p)).float().to(image.device) for p in poses]
+        Ka = to_device(scale_intrinsics(torch.from_numpy(K), Wa / W, Ha / H).float(), image.device)
+        views = [to_device(self.frame.viewmat_to_model(torch.from_numpy(p)).float(), image.device) for p in poses]
         view, stats = align(lambda v: self.render_view(v, Ka, Wa, Ha, renders), query, Ka, views, self.cfg.align)
         return nearest_rotation(self.frame.viewmat_to_dataset(view.double().cpu()).numpy()), stats
 
