@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..common.device import to_device
+from ..common.device import small_tensor, to_device
 from ..common.geometry import scale_intrinsics
 
 Render = Callable[[Tensor], Tuple[Tensor, Tensor, Tensor]]
@@ -128,7 +128,7 @@ def _level(rgb: Tensor, depth: Tensor, alpha: Tensor, pyramid: List[Tensor], K: 
     uv1 = torch.stack([xs + 0.5, ys + 0.5, torch.ones_like(z)], -1)
     points = (uv1 @ torch.linalg.inv_ex(Kl).inverse.T) * z[:, None]  # inv_ex: no check that waits for a GPU
     h, w = pyramid[lvl].shape[-2:]
-    half = Kl.new_tensor([w / 2, h / 2])
+    half = small_tensor([w / 2, h / 2], Kl, Kl.dtype)
     return _Level(points, colours, fit, pyramid[lvl], Kl.diagonal()[:2], Kl[:2, 2] - half, half, half - 0.5, 2.0**lvl)
 
 
