@@ -186,7 +186,7 @@ def lift(pixels: Tensor, depth: Tensor, alpha: Tensor, K: Tensor, viewmat: Tenso
     Args:
         pixels: [M,2] continuous pixels. depth, alpha: [H,W]. K: [3,3]. viewmat: [4,4] w2c.
     Returns:
-        points [M',3] in the viewmat's world frame and the mask [M] of pixels with valid depth.
+        points [M',3] in the viewmat's world frame and the indices [M'] of the pixels with valid depth.
     """
     H, W = depth.shape
     ix, iy = pixels[:, 0].long().clamp(0, W - 1), pixels[:, 1].long().clamp(0, H - 1)
@@ -196,4 +196,4 @@ def lift(pixels: Tensor, depth: Tensor, alpha: Tensor, K: Tensor, viewmat: Tenso
     uv1 = torch.cat([pixels[idx], torch.ones_like(pixels[idx, :1])], -1)
     cam = (uv1 @ torch.linalg.inv_ex(K).inverse.T) * z[idx, None]
     c2w = torch.linalg.inv_ex(viewmat).inverse
-    return cam @ c2w[:3, :3].T + c2w[:3, 3], ok
+    return cam @ c2w[:3, :3].T + c2w[:3, 3], idx

@@ -124,7 +124,7 @@ class Refiner:
         if key is not None and key in renders:
             return renders[key]
         with torch.no_grad():
-            render, alpha, _ = self.model.render(view[None], to_device(K, view.device)[None], W, H, "RGB+ED")
+            render, alpha, _ = self.model.render(view[None], K[None], W, H, "RGB+ED")
         rgb = (render[0, ..., :3] + (1 - alpha[0]) * self.cfg.background).clamp(0, 1).permute(2, 0, 1)
         out = rgb, render[0, ..., 3], alpha[0, ..., 0]
         if keep and key is not None:
@@ -149,10 +149,10 @@ class Refiner:
             fr = self.extractor.dense(rgb[None], raw=True)[0]
         with watch("match"):
             q_px, r_px, stats = dense_matches(fq, fr, alpha, self.cfg.dense, self.extractor)
-            X, ok = lift(r_px.double(), depth.double(), alpha.double(), to_device(Kw.double(), dev), view.double(),
+            X, valid = lift(r_px.double(), depth.double(), alpha.double(), to_device(Kw.double(), dev), view.double(),
                          self.cfg.dense.min_alpha)
             p3d = self.frame.points_to_dataset(X.cpu()).numpy()
-            p2d = (q_px[ok].double().cpu() * torch.tensor([W / Ww, H / Hw], dtype=torch.float64)).numpy()
+            p2d = (q_px[valid].double().cpu() * torch.tensor([W / Ww, H / Hw], dtype=torch.float64)).numpy()
         thr = self.cfg.reproj * max(Ww, Hw) / 640 * W / Ww  # in query pixels
         stats["correspondences"] = len(p2d)
         with watch("pnp"):

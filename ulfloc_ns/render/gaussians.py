@@ -14,6 +14,7 @@ from typing import Dict, Literal, Mapping, Optional
 import torch
 from torch import Tensor
 
+from ..common.device import to_device
 from . import Backend, rasterize
 
 PARAMS = ("means", "scales", "quats", "features_dc", "features_rest", "opacities")
@@ -47,8 +48,8 @@ def render_gaussians(
     Args:
         params: the raw parameters of `PARAMS`; their SH degree follows from features_rest.
         viewmats: [C,4,4] OpenCV world-to-camera in the model's (nerfstudio) frame. Ks: [C,3,3]. Both go
-            to the Gaussians' device (gsplat takes only CUDA tensors; nerfstudio's
-            `Cameras.get_intrinsics_matrices` builds Ks on the CPU).
+            to the Gaussians' device without waiting (`common.device`; gsplat takes only CUDA tensors,
+            nerfstudio's `Cameras.get_intrinsics_matrices` builds Ks on the CPU).
         sh_degree: SH degree to evaluate (default: all of the features').
     Returns:
         render [C,H,W,3 or 4] (RGB, then expected z-depth), alpha [C,H,W,1], meta.
@@ -59,7 +60,7 @@ def render_gaussians(
         sh = degree if sh_degree is None else sh_degree
     else:
         colors, sh = torch.sigmoid(colors).squeeze(1), None
-    viewmats, Ks = viewmats.to(params["means"].device), Ks.to(params["means"].device)
+    viewmats, Ks = to_device(viewmats, params["means"].device), to_device(Ks, params["means"].device)
     return rasterize(
         means=params["means"],
         quats=params["quats"],
