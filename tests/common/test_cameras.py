@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from ulfloc_ns.common.cameras import Distortion, parse_intrinsics_line, undistort
+from ulfloc_ns.common.cameras import Distortion, _rectify_maps, parse_intrinsics_line, undistort
 from ulfloc_ns.common.errors import UserError
 
 from ..lenses import pixel_centres, resample, through_lens
@@ -18,12 +18,17 @@ LENSES = {  # (COLMAP model, params after fx/f..cy) for a 160x120 image whose vi
 @pytest.mark.parametrize("model", LENSES)
 def test_undistorted_images_show_the_scene_where_their_pinhole_says(model, synthetic_scene):
     """A view of the synthetic scene seen through the lens, undistorted, is the scene's pinhole view
-    resampled at the undistorted K: pixel for pixel, and with every pixel seeing the image."""
+    resampled at the undistorted K: pixel for pixel, and with every pixel seeing the image. A second image
+    of the camera takes its undistortion maps from the cache and comes out the same."""
     ref, K_ref = synthetic_scene.images[0], synthetic_scene.K.double().numpy()
     W, H = synthetic_scene.width, synthetic_scene.height
     _, K, dist, _, _ = parse_intrinsics_line(f"q.png {model} {W} {H} {' '.join(map(str, LENSES[model]))}", "test")
     assert dist.fisheye == model.endswith("FISHEYE")
-    image, K_out = undistort(through_lens(ref, K_ref, K, dist), K, dist)
+    lensed = through_lens(ref, K_ref, K, dist)
+    image, K_out = undistort(lensed, K, dist)
+    hits = _rectify_maps.cache_info().hits
+    again, K_again = undistort(lensed, K, dist)
+    assert _rectify_maps.cache_info().hits == hits + 1 and np.array_equal(again, image) and np.array_equal(K_again, K_out)
     rays = (pixel_centres(W, H) - K_out[:2, 2]) / np.diag(K_out)[:2]
     expected = resample(ref, K_ref, rays, W, H)
     err = np.abs(image.astype(float) - expected).mean()

@@ -167,6 +167,20 @@ def undistorted_intrinsics(K: np.ndarray, dist: Optional[Distortion], width: int
     return np.diag([w / width, h / height, 1.0]) @ K, w, h
 
 
+@functools.lru_cache(maxsize=4)
+def _rectify_maps(K: Tuple[float, ...], K_new: Tuple[float, ...], coeffs: Tuple[float, ...], fisheye: bool,
+                  size: Tuple[int, int]) -> Tuple[np.ndarray, np.ndarray]:
+    """OpenCV's undistortion maps [H,W] float32 (x, y; read-only) from a camera with K and `coeffs` to the
+    pinhole K_new (each [3,3] row-major, OpenCV's pixel centres) at size (W, H). Cached: every image of a
+    camera needs the same maps, which cost more than the remap itself (2.0 and 1.8 ms for fox's 540x960);
+    4 cameras, since a 4000x3000 one's maps take 96 MB."""
+    rectify = cv2.fisheye.initUndistortRectifyMap if fisheye else cv2.initUndistortRectifyMap
+    maps = rectify(np.reshape(K, (3, 3)), np.array(coeffs), np.eye(3), np.reshape(K_new, (3, 3)), size, cv2.CV_32FC1)
+    for m in maps:
+        m.flags.writeable = False
+    return maps
+
+
 def undistort(image: np.ndarray, K: np.ndarray, dist: Optional[Distortion], downscale: int = 1, nearest: bool = False):
     """Undistorts and downscales an image (a mask with `nearest`); returns it with its pinhole K (see
     `undistorted_intrinsics`)."""
@@ -175,8 +189,8 @@ def undistort(image: np.ndarray, K: np.ndarray, dist: Optional[Distortion], down
     if has_distortion(dist):
         K_full = np.diag([width / w, height / h, 1.0]) @ K_out
         unshift = np.linalg.inv(_SHIFT)
-        rectify = cv2.fisheye.initUndistortRectifyMap if dist.fisheye else cv2.initUndistortRectifyMap
-        mapx, mapy = rectify(unshift @ K, dist.coeffs, np.eye(3), unshift @ K_full, (width, height), cv2.CV_32FC1)
+        mapx, mapy = _rectify_maps(tuple((unshift @ K).ravel()), tuple((unshift @ K_full).ravel()),
+                                   tuple(np.ravel(dist.coeffs)), dist.fisheye, (width, height))
         image = cv2.remap(image, mapx, mapy, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
                           borderMode=cv2.BORDER_CONSTANT)
     if downscale > 1:
