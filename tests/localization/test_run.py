@@ -87,8 +87,8 @@ def test_output_folder_problems_are_user_errors(tmp_path):
 
 
 def test_pipelined_loop_keeps_order_results_and_bounded_memory(tmp_path):
-    """Three workers and two images read ahead: the results are the serial loop's, in query order, and
-    never more than workers + read_ahead images are in memory at once."""
+    """Three workers and two images read ahead: the results are the serial loop's, in query order, never
+    more than workers + read_ahead images are in memory at once, and three threads read them."""
     import threading
     import time
 
@@ -102,14 +102,16 @@ def test_pipelined_loop_keeps_order_results_and_bounded_memory(tmp_path):
         cv2.imwrite(str(tmp_path / f"{i}.png"), rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))
         qs.append(Query(f"q{i}", tmp_path / f"{i}.png", np.diag([50.0, 50, 1]) + np.array([[0, 0, 32], [0, 0, 24], [0, 0, 0]]),
                         (64, 48), index=i))
-    lock, state = threading.Lock(), {"held": 0, "peak": 0}
+    lock, state, readers = threading.Lock(), {"held": 0, "peak": 0}, set()
     original = Query._read
 
     def counted(self):
         out = original(self)
+        time.sleep(0.01)  # reads overlap: the pool starts a thread for each while it has fewer than 3
         with lock:
             state["held"] += 1
             state["peak"] = max(state["peak"], state["held"])
+            readers.add(threading.current_thread().name)
         return out
 
     class Loader:
@@ -124,11 +126,13 @@ def test_pipelined_loop_keeps_order_results_and_bounded_memory(tmp_path):
     try:
         serial = [r.to_json() for r in localized(Loader(), qs, workers=1, read_ahead=0)]
         state["peak"] = 0
+        readers.clear()
         piped = [r.to_json() for r in localized(Loader(), qs, workers=3, read_ahead=2)]
     finally:
         Query._read = original
     assert piped == serial and [r["name"] for r in piped] == [q.name for q in qs]
     assert 3 <= state["peak"] <= 5
+    assert len(readers) == 3 and all(n.startswith("ulfloc-read") for n in readers), readers
 
 
 def test_streams_give_each_worker_a_cuda_stream_drained_per_query(monkeypatch):
@@ -184,5 +188,5 @@ def test_streams_give_each_worker_a_cuda_stream_drained_per_query(monkeypatch):
     assert 1 <= len(made) <= 3 and all(len(s.threads) == 1 for s in made)
     assert sum(s.synced for s in made) == len(qs)
     seen.clear()
-    list(localized(OnCuda(), qs, workers=3, read_ahead=1))  # streams off: the default stream
+    list(localized(OnCuda(), qs, workers=3, read_ahead=1, streams=False))  # the default stream
     assert not seen

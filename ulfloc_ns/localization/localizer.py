@@ -316,7 +316,7 @@ class Localizer:
 
     def localize_stream(self, images: Iterable[Union[Query, np.ndarray, str, Path]],
                         camera: Optional[Union[Camera, str]] = None, workers: int = WORKERS, read_ahead: int = 2,
-                        streams: bool = False, batch: int = 1) -> Iterator[QueryResult]:
+                        streams: bool = True, batch: int = 1) -> Iterator[QueryResult]:
         """Localizes a stream of images (a camera's frames, a list of files) in ns-localize's pipelined
         loop (`run.localized`): each image's `localize` result, in the stream's order, while the next
         images are read and localized. Images are as for `localize`, all with `camera`; arrays are named

@@ -38,8 +38,14 @@ from .batching import batched
 from .distributed import Shard
 
 RUN_FILE = "run.json"
-WORKERS = 2
-"""Queries in flight by default (ns-localize --workers): 20-25 % more queries per second than 1 on a 2-core CPU."""
+WORKERS = 4
+"""Queries in flight by default (ns-localize --workers). fox x2 on an H100 with ns-localize's defaults: 5.7
+queries/s with 1, 14.3 with 4 (14.7 with a CUDA stream each), 13.2 with 16 (docs/benchmarks.md, session
+31); on a 2-core CPU 2 and 4 give the same, 20-25 % more than 1."""
+READERS = 4
+"""Most threads reading images ahead (one per worker up to this): one reader caps a GPU's queries per
+second at one over its time per image (fox x2 on an H100 with 16 workers: 30 queries/s with every
+worker waiting about 0.3 s for its image, docs/benchmarks.md, session 31)."""
 
 
 def sha256(path: Path) -> str:
@@ -137,24 +143,26 @@ def _on_own_stream(localize: Callable[[Query], QueryResult], device: torch.devic
 def check_pipeline(streams: bool, batch: int) -> None:
     """Refuses pipeline settings that do not combine (a user error, before any work)."""
     if streams and batch > 1:
-        raise UserError("--streams and --batch > 1 do not combine: a batch runs on one worker's stream")
+        raise UserError("--streams and --batch > 1 do not combine (a batch runs on one worker's stream): add --no-streams")
 
 
 def localized(localizer, queries: Iterable[Query], workers: int = 1, read_ahead: int = 2,
-              streams: bool = False, batch: int = 1) -> Iterator[QueryResult]:
+              streams: bool = True, batch: int = 1, readers: Optional[int] = None) -> Iterator[QueryResult]:
     """The results of `queries` (a list, or a stream pulled as slots free), in their order. A background
-    thread reads, decodes and undistorts the images of the next `workers + read_ahead` queries; `workers`
+    pool reads, decodes and undistorts the images of the next `workers + read_ahead` queries; `workers`
     threads localize that many queries at once (torch, OpenCV and poselib release the GIL, so one query's
     reading, SIFT and RANSAC overlap another's extraction and rendering). With `streams`, on a CUDA localizer (`localizer.device`), each
     worker queues its kernels on its own stream; with `batch` > 1 (a Localizer's), the workers' network
     calls and renders that meet run in batches of up to `batch` (`batching.py`; not with `streams`).
+    `readers` threads read the images (default one per worker, up to `READERS`), each query's as soon as
+    it is queued.
     Each query's result is the serial loop's (to rounding, with batches): the localizer keeps no state
     between queries. At most `workers + read_ahead` images are in memory."""
     check_pipeline(streams, batch)
     if workers <= 1 and read_ahead <= 0:
         yield from (localizer.localize(q) for q in queries)
         return
-    reader = ThreadPoolExecutor(1, thread_name_prefix="ulfloc-read")
+    reader = ThreadPoolExecutor(readers or min(max(1, workers), READERS), thread_name_prefix="ulfloc-read")
     pool = ThreadPoolExecutor(max(1, workers), thread_name_prefix="ulfloc-localize")
     jobs: Deque[Future] = deque()
     pending = iter(queries)
@@ -183,7 +191,7 @@ def localized(localizer, queries: Iterable[Query], workers: int = 1, read_ahead:
 def run_queries(localizer, queries: Sequence[Query], output_dir: Path, run: dict,
                 thresholds: str = "indoor", scene_units: bool = False,
                 progress: Optional[Callable[[], None]] = None, shard: Shard = Shard(),
-                workers: int = WORKERS, read_ahead: int = 2, streams: bool = False, batch: int = 1) -> Optional[dict]:
+                workers: int = WORKERS, read_ahead: int = 2, streams: bool = True, batch: int = 1) -> Optional[dict]:
     """Localizes this process's share of `queries` not already finished in `output_dir`, then writes the
     outputs (rank 0).
 

@@ -135,16 +135,17 @@ class Localize:
     """Also write PNGs: query beside the render at the final pose with the coarse inliers, and the error curve."""
     workers: int = WORKERS
     """Queries localized at once, in threads (one query's PnP, SIFT and reading overlap another's
-    rendering and matching); the results do not depend on it. 2 gives 20-25 % more queries per second
-    than 1 on a 2-core CPU."""
+    rendering and matching); the results do not depend on it. On an H100 (fox x2) 4 gave 2.5 times the
+    queries per second of 1, and 16 fewer than 4; on a 2-core CPU 2 and 4 gave the same, 20-25 % more than 1."""
     read_ahead: int = 2
-    """Queries whose images a background thread reads and undistorts ahead of the localizer."""
-    streams: bool = False
-    """On a GPU, each worker queues its kernels on a CUDA stream of its own (with --workers > 1)."""
+    """Queries whose images are read and undistorted ahead of the localizer (by one thread per worker, up to 4)."""
+    streams: bool = True
+    """On a GPU, each worker queues its kernels on a CUDA stream of its own (with --workers > 1): 3 % more
+    queries per second with 4 workers on an H100 (fox x2, ns-localize's defaults), poses the same."""
     batch: int = 1
-    """Up to this many workers' network calls and renders that meet run as one batch (with --workers > 1;
-    not with --streams); poses equal the serial loop's to rounding. Off until measured on a GPU: on a
-    2-core CPU it gains nothing."""
+    """Up to this many workers' network calls and renders that meet run as one batch (with --workers > 1
+    and --no-streams); poses equal the serial loop's to rounding. Off: it gained nothing on an H100 (fox
+    x2: 13.9 queries/s with 4 workers batched by 4, 14.3 without) nor on a 2-core CPU."""
     device: Optional[str] = None
     """Torch device (default: cuda when available, else cpu; under torchrun cuda:LOCAL_RANK)."""
     data: Optional[Path] = None
