@@ -12,6 +12,7 @@ in --out/runs; `--stages` picks what runs (the peer needs no GPU and no trained 
 
 from __future__ import annotations
 
+import gc
 import json
 import subprocess
 import threading
@@ -89,7 +90,8 @@ class Benchmark:
 
 
 class GpuMemory:
-    """Peak GPU memory over a block: torch's allocator peak and nvidia-smi's device-wide reading."""
+    """Peak GPU memory over a block: torch's allocator peak (and what it held at the start: what earlier
+    blocks left alive) and nvidia-smi's device-wide reading."""
 
     def __init__(self, device: str):
         self.cuda = device.startswith("cuda")
@@ -101,6 +103,7 @@ class GpuMemory:
             return self
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
+        self.baseline = torch.cuda.memory_allocated()
         try:
             self.proc = subprocess.Popen(["nvidia-smi", "--query-gpu=memory.used,utilization.gpu",
                                           "--format=csv,noheader,nounits", "-lms", "200"], stdout=subprocess.PIPE, text=True)
@@ -128,6 +131,7 @@ class GpuMemory:
         if not self.cuda:
             return {}
         return {"peak_allocated_mib": torch.cuda.max_memory_allocated() / 2**20, "peak_nvidia_smi_mib": self.peak_smi,
+                "allocated_at_start_mib": self.baseline / 2**20,
                 "gpu_busy_fraction": sum(self.busy) / len(self.busy) if self.busy else None}
 
 
@@ -329,13 +333,21 @@ def stage_throughput(b: Benchmark, res: Results, tm) -> None:
     for name, cfg in configs:
         # The serial loop (nothing read ahead) first: the reference for speed and poses. On a GPU, the
         # pipelined runs again with a CUDA stream per worker (`localized(streams=True)`), and with the
-        # workers' network calls and renders batched (`batch`, as many as there are workers).
-        runs = [(f"{name}-serial", 1, 0, False, 1)] + [(f"{name}-workers{w}", w, 2, False, 1) for w in b.throughput_workers]
+        # workers' network calls and renders batched (`batch`, as many as there are workers). The most
+        # workers run once more with a single thread reading the images (before session 31's pool).
+        runs = [(f"{name}-serial", 1, 0, False, 1, None)] + [(f"{name}-workers{w}", w, 2, False, 1, None)
+                                                             for w in b.throughput_workers]
         if b.device.startswith("cuda"):
-            runs += [(f"{name}-workers{w}-streams", w, 2, True, 1) for w in b.throughput_workers if w > 1]
-            runs += [(f"{name}-workers{w}-batch{w}", w, 2, False, w) for w in b.throughput_workers if w > 1]
+            runs += [(f"{name}-workers{w}-streams", w, 2, True, 1, None) for w in b.throughput_workers if w > 1]
+            runs += [(f"{name}-workers{w}-batch{w}", w, 2, False, w, None) for w in b.throughput_workers if w > 1]
+        most = max(b.throughput_workers)
+        runs += [(f"{name}-workers{most}-readers1", most, 2, False, 1, 1)] if most > 1 else []
         if all(res.get("throughput", k) is not None for k, *_ in runs):
             continue
+        loc = None  # the last configuration's localizer goes before this one's is made: peaks are each run's
+        gc.collect()
+        if b.device.startswith("cuda"):
+            torch.cuda.empty_cache()
 
         def make():
             loc = Localizer.from_map(tm, b.out / "landmarks" / "kc-gwff.pt", cfg)
@@ -349,11 +361,12 @@ def stage_throughput(b: Benchmark, res: Results, tm) -> None:
         if loc is None:
             continue
         serial = None
-        for key, workers, read_ahead, streams, batch in runs:
+        for key, workers, read_ahead, streams, batch, readers in runs:
 
             def run() -> dict:
                 with batched(loc, batch) as batchers:  # as localized(batch=...), keeping the batch sizes
-                    out = timed(b.device, lambda: {"results": list(localized(loc, queries, workers, read_ahead, streams))})
+                    out = timed(b.device, lambda: {"results": list(localized(loc, queries, workers, read_ahead, streams,
+                                                                             readers=readers))})
                 if batchers:
                     out["mean_batch"] = {k: bt.mean_size for k, bt in zip(("network", "render"), batchers)}
                 return out
@@ -382,7 +395,7 @@ SPEED_METHODS: Dict[str, Tuple[str, Dict[str, object]]] = {
     "splatfacto": ("splatfacto", {}), "ulfloc": ("ulfloc", {}), "ulfloc-classic": ("ulfloc", {"rasterize_mode": "classic"})}
 
 
-def profile_summary(fn: Callable[[], object], top: int = 25) -> Dict[str, list]:
+def profile_summary(fn: Callable[[], object], top: int = 40) -> Dict[str, list]:
     """fn() under cProfile: its `top` functions by own time and by cumulative time (seconds, calls). On a
     GPU, kernel time shows up where Python waits for it (a .item(), a copy to the CPU)."""
     import cProfile
@@ -520,11 +533,12 @@ def markdown(res: Results, b: Benchmark) -> str:
         lines += ["| " + " | ".join(r) + " |" for r in rows]
         lines.append("")
     if "throughput" in d:
-        lines += ["| configuration, workers | queries | queries/s | GPU busy | peak alloc MiB | "
+        lines += ["| configuration, workers | queries | queries/s | GPU busy | peak alloc MiB (at start) | "
                   "pose difference vs serial, median / max | mean batch (network, render) |", "|---|---|---|---|---|---|---|"]
         lines += [f"| {k} | {v['queries']} | {_failed(v)} | | | | |" if "error" in v else
                   f"| {k} | {v['queries']} | {v['queries_per_second']:.2f} | {_fmt(v.get('gpu_busy_fraction'), '.2f')} | "
-                  f"{_fmt(v.get('peak_allocated_mib'), '.0f')} | {_fmt(v.get('median_relative_pose_difference'), '.2g')} / "
+                  f"{_fmt(v.get('peak_allocated_mib'), '.0f')} ({_fmt(v.get('allocated_at_start_mib'), '.0f')}) | "
+                  f"{_fmt(v.get('median_relative_pose_difference'), '.2g')} / "
                   f"{v['max_relative_pose_difference']:.2g} | "
                   + (" / ".join(f"{x:.1f}" for x in v["mean_batch"].values()) if "mean_batch" in v else "-") + " |"
                   for k, v in d["throughput"].items()]
