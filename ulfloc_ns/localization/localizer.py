@@ -49,6 +49,13 @@ from .refine import RefineConfig, Refiner, render_support
 from .run import WORKERS, localized
 
 
+COARSE_MIN_ITERATIONS = 100
+"""RANSAC's fewest iterations for the coarse PnP (its success probability ends it later where the inliers
+are few). With the paper's 1000 a PnP took 25.6 ms for the demo map's photos and 28.9 ms for fox x8's on
+this project's 2-core CPU, with 100 19.1 and 14.2 ms: the same final poses and coarse medians, inlier
+counts within 1 (docs/benchmarks.md, session 31)."""
+
+
 @dataclass
 class LocalizeConfig:
     num_keypoints: int = 2048
@@ -231,7 +238,8 @@ class Localizer:
         if "matches" not in stats:
             return Coarse(None, stats, none, ("keypoints", f"{stats['keypoints']} keypoints"))
         with watch("pnp"):
-            res = solve_pnp(m.p2d, self.lm_xyz[m.ids], K, W, H, self.cfg.coarse_reproj * max(W, H) / 640, iterations)
+            res = solve_pnp(m.p2d, self.lm_xyz[m.ids], K, W, H, self.cfg.coarse_reproj * max(W, H) / 640, iterations,
+                            COARSE_MIN_ITERATIONS)
         if res is None:
             stats["inliers"] = 0
             return Coarse(None, stats, none, ("coarse", f"coarse PnP failed on {len(m.ids)} matches"))
