@@ -44,3 +44,35 @@ def test_training_view_intrinsics_equal_splatfacto_s(trained):
             assert torch.equal(K, ref.get_intrinsics_matrices()), s
             assert (W, H) == (int(ref.width.item()), int(ref.height.item())), s
     assert (2, 0.3) in model._views
+
+
+def test_training_views_come_in_stock_order_with_cameras_made_once(trained):
+    """Two epochs of `next_train` give the stock datamanager's views in its (seeded) order, each view's
+    camera equal to stock's slice of the training cameras and its image the same, the camera made at
+    the view's first step and handed out again after; the view's world-to-camera matrix, as
+    `opengl_c2w_to_viewmat` makes it, is remembered while the camera optimiser is off."""
+    import copy
+
+    from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanager
+
+    from ulfloc_ns.common.geometry import opengl_c2w_to_viewmat
+
+    dm, model = trained[0].pipeline.datamanager, trained[0].pipeline.model
+    n = 2 * len(dm.train_dataset) + 1
+    state = list(dm.train_unseen_cameras), copy.deepcopy(getattr(dm, "random_generator", None))
+    stock = [FullImageDatamanager.next_train(dm, i) for i in range(n)]
+    dm.train_unseen_cameras, dm.random_generator = list(state[0]), state[1]
+    ours = [dm.next_train(i) for i in range(n)]
+    fields = ("camera_to_worlds", "fx", "fy", "cx", "cy", "width", "height", "camera_type")
+    for (cam, data), (ref, ref_data) in zip(ours, stock):
+        assert cam.metadata["cam_idx"] == ref.metadata["cam_idx"]
+        assert all(torch.equal(getattr(cam, f), getattr(ref, f)) for f in fields)
+        assert torch.equal(data["image"], ref_data["image"])
+    first = {}
+    for cam, _ in ours:
+        assert first.setdefault(cam.metadata["cam_idx"], cam) is cam
+    model.train()
+    cam = ours[0][0]
+    view = model._viewmat(cam, cam.camera_to_worlds)
+    assert torch.equal(view, opengl_c2w_to_viewmat(cam.camera_to_worlds))
+    assert model._viewmat(cam, cam.camera_to_worlds) is view

@@ -9,7 +9,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from nerfstudio.configs.base_config import ViewerConfig
-from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanagerConfig
 from nerfstudio.engine.optimizers import AdamOptimizerConfig
 from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
 from nerfstudio.engine.trainer import TrainerConfig
@@ -17,6 +16,7 @@ from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
 from nerfstudio.plugins.types import MethodSpecification
 
 from .common.errors import UserError
+from .datamanager import UlflocDatamanagerConfig
 from .dataparsers.base import UlflocDataParserConfig
 from .dataparsers.posed_colmap import PosedColmapDataParserConfig
 from .model import UlflocModelConfig
@@ -61,7 +61,7 @@ def ulfloc_trainer_config() -> UlflocTrainerConfig:
         max_num_iterations=30000,
         mixed_precision=False,
         pipeline=VanillaPipelineConfig(
-            datamanager=FullImageDatamanagerConfig(
+            datamanager=UlflocDatamanagerConfig(
                 dataparser=PosedColmapDataParserConfig(), cache_images_type="uint8"
             ),
             model=UlflocModelConfig(),

@@ -131,6 +131,7 @@ class UlflocModel(SplatfactoModel):
             raise UserError("--pipeline.model.use-bilateral-grid: ulfloc does not support the bilateral grid")
         self.background_color = eval_background(self.config.background_color)
         self._views: Dict[Tuple[int, float], Tuple[Tensor, int, int]] = {}  # (training view, scale) -> K, W, H
+        self._viewmats: Dict[int, Tensor] = {}  # training view -> w2c
         self.strategy = DenseStatsStrategy(
             prune_opa=self.config.cull_alpha_thresh,
             grow_grad2d=self.config.densify_grad_thresh,
@@ -173,7 +174,7 @@ class UlflocModel(SplatfactoModel):
         self.last_size = (H, W)
         render_mode = "RGB+ED" if self.config.output_depth_during_training or not self.training else "RGB"
         sh = min(self.step // self.config.sh_degree_interval, self.config.sh_degree)
-        render, alpha, self.info = self.render(opengl_c2w_to_viewmat(c2w), K, W, H, render_mode, sh)
+        render, alpha, self.info = self.render(self._viewmat(camera, c2w), K, W, H, render_mode, sh)
         if self.training:
             self.strategy.step_pre_backward(self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info)
         background = self._get_background_color()
@@ -184,6 +185,17 @@ class UlflocModel(SplatfactoModel):
         if not self.training:
             background = background.expand(H, W, 3)
         return {"rgb": rgb.squeeze(0), "depth": depth, "accumulation": alpha.squeeze(0), "background": background}
+
+    def _viewmat(self, camera: Cameras, c2w: Tensor) -> Tensor:
+        """The [1,4,4] OpenCV world-to-camera matrix of c2w [1,3,4], remembered for a training view while
+        the camera optimiser is off (its c2w is then the view's own, unchanged: 20 ops a step saved)."""
+        fixed = self.training and self.config.camera_optimizer.mode == "off"
+        idx = (camera.metadata or {}).get("cam_idx") if fixed else None
+        if idx is None:
+            return opengl_c2w_to_viewmat(c2w)
+        if idx not in self._viewmats:
+            self._viewmats[idx] = opengl_c2w_to_viewmat(c2w)
+        return self._viewmats[idx]
 
     def _intrinsics(self, camera: Cameras, s: float) -> Tuple[Tensor, int, int]:
         """K [1,3,3], W and H of a one-camera `camera` at `s` times its resolution: what splatfacto gets
