@@ -32,7 +32,6 @@ from nerfstudio.models.splatfacto import (
     num_sh_bases,
     random_quat_tensor,
 )
-from pytorch_msssim import SSIM
 from torch import Tensor
 
 from .render import Backend
@@ -40,6 +39,7 @@ from .render.gaussians import eval_background, render_gaussians
 from .common.blocks import knn
 from .common.errors import UserError
 from .common.geometry import opengl_c2w_to_viewmat, scale_intrinsics
+from .common.ssim import FusedSSIM
 
 
 @dataclass
@@ -118,7 +118,7 @@ class UlflocModel(SplatfactoModel):
         from torchmetrics.image import PeakSignalNoiseRatio
 
         self.psnr = PeakSignalNoiseRatio(data_range=1.0)
-        self.ssim = SSIM(data_range=1.0, size_average=True, channel=3)
+        self.ssim = FusedSSIM()  # splatfacto's SSIM(data_range=1.0, size_average=True, channel=3), fewer ops
         if self.config.use_lpips:
             from torchmetrics.image.lpip import LearnedPerceptualImagePatchSimilarity
 
