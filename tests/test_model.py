@@ -76,3 +76,20 @@ def test_training_views_come_in_stock_order_with_cameras_made_once(trained):
     view = model._viewmat(cam, cam.camera_to_worlds)
     assert torch.equal(view, opengl_c2w_to_viewmat(cam.camera_to_worlds))
     assert model._viewmat(cam, cam.camera_to_worlds) is view
+
+
+@pytest.mark.parametrize("masked", [False, True])
+def test_training_losses_equal_splatfacto_s(trained, masked):
+    """The loss dict of a training view, with and without a mask, as splatfacto computes it (its zero
+    scale term made on the device instead of copied there)."""
+    from nerfstudio.models.splatfacto import SplatfactoModel
+
+    dm, model = trained[0].pipeline.datamanager, trained[0].pipeline.model
+    model.train()
+    camera, batch = dm.next_train(0)
+    if masked:
+        batch = {**batch, "mask": torch.arange(batch["image"].shape[0])[:, None, None].expand(*batch["image"].shape[:2], 1) % 2 == 0}
+    outputs = model.get_outputs(camera)
+    ours, theirs = model.get_loss_dict(outputs, batch), SplatfactoModel.get_loss_dict(model, outputs, batch)
+    assert ours.keys() == theirs.keys() and all(torch.equal(ours[k], theirs[k]) for k in ours), (ours, theirs)
+    assert 0 < ours["main_loss"] < 1

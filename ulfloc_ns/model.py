@@ -212,6 +212,25 @@ class UlflocModel(SplatfactoModel):
             self._views[key] = K, W, H
         return K, W, H
 
+    def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, Tensor]:
+        """splatfacto's losses, with the zero scale-regularisation term made on the device: splatfacto
+        copies a CPU zero there at every step without the term (all of them by default), and PyTorch's
+        copy from pageable memory to a GPU waits for that GPU's queue to drain (a sync per step)."""
+        if self.config.use_scale_regularization and self.step % 10 == 0:
+            return super().get_loss_dict(outputs, batch, metrics_dict)
+        gt_img = self.composite_with_background(self.get_gt_img(batch["image"]), outputs["background"])
+        pred_img = outputs["rgb"]
+        if "mask" in batch:  # as splatfacto: masked pixels black in both
+            mask = self._downscale_if_required(batch["mask"]).to(self.device)
+            gt_img, pred_img = gt_img * mask, pred_img * mask
+        l1 = torch.abs(gt_img - pred_img).mean()
+        simloss = 1 - self.ssim(gt_img.permute(2, 0, 1)[None, ...], pred_img.permute(2, 0, 1)[None, ...])
+        loss_dict = {"main_loss": (1 - self.config.ssim_lambda) * l1 + self.config.ssim_lambda * simloss,
+                     "scale_reg": torch.zeros((), device=self.device)}
+        if self.training:
+            self.camera_optimizer.get_loss_dict(loss_dict)
+        return loss_dict
+
     def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
         """In training (logged every few steps, computed every step) PSNR directly, not through
         torchmetrics' stateful metric (some 40 ops a step); evaluation as splatfacto's."""
