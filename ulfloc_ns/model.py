@@ -132,6 +132,7 @@ class UlflocModel(SplatfactoModel):
         self.background_color = eval_background(self.config.background_color)
         self._views: Dict[Tuple[int, float], Tuple[Tensor, int, int]] = {}  # (training view, scale) -> K, W, H
         self._viewmats: Dict[int, Tensor] = {}  # training view -> w2c
+        self._gt_memo: Optional[Tuple[Tensor, Tensor, Tensor]] = None  # the last (image, background, gt)
         self.strategy = DenseStatsStrategy(
             prune_opa=self.config.cull_alpha_thresh,
             grow_grad2d=self.config.densify_grad_thresh,
@@ -212,13 +213,23 @@ class UlflocModel(SplatfactoModel):
             self._views[key] = K, W, H
         return K, W, H
 
+    def _gt_rgb(self, image: Tensor, background: Tensor) -> Tensor:
+        """splatfacto's ground truth for a step's loss and metrics (`get_gt_img`, composited on the step's
+        background): made once for both, which ask with the same image and background tensors."""
+        memo = self._gt_memo
+        if memo is not None and memo[0] is image and memo[1] is background:
+            return memo[2]
+        gt = self.composite_with_background(self.get_gt_img(image), background)
+        self._gt_memo = (image, background, gt)
+        return gt
+
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, Tensor]:
         """splatfacto's losses, with the zero scale-regularisation term made on the device: splatfacto
         copies a CPU zero there at every step without the term (all of them by default), and PyTorch's
         copy from pageable memory to a GPU waits for that GPU's queue to drain (a sync per step)."""
         if self.config.use_scale_regularization and self.step % 10 == 0:
             return super().get_loss_dict(outputs, batch, metrics_dict)
-        gt_img = self.composite_with_background(self.get_gt_img(batch["image"]), outputs["background"])
+        gt_img = self._gt_rgb(batch["image"], outputs["background"])
         pred_img = outputs["rgb"]
         if "mask" in batch:  # as splatfacto: masked pixels black in both
             mask = self._downscale_if_required(batch["mask"]).to(self.device)
@@ -236,7 +247,7 @@ class UlflocModel(SplatfactoModel):
         torchmetrics' stateful metric (some 40 ops a step); evaluation as splatfacto's."""
         if not self.training or self.config.color_corrected_metrics:
             return super().get_metrics_dict(outputs, batch)
-        gt = self.composite_with_background(self.get_gt_img(batch["image"]), outputs["background"])
+        gt = self._gt_rgb(batch["image"], outputs["background"])
         metrics = {"psnr": -10 * torch.log10(torch.mean((outputs["rgb"] - gt) ** 2)), "gaussian_count": self.num_points}
         self.camera_optimizer.get_metrics_dict(metrics)
         return metrics
