@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import gc
 import json
+import shutil
 import subprocess
 import threading
 import time
@@ -77,6 +78,18 @@ class Benchmark:
     """throughput stage: render-and-match rounds to measure (direct alignment as ns-localize's default)."""
     throughput_workers: Tuple[int, ...] = (1, 4, 16)
     """throughput stage: queries in flight (ns-localize --workers); 1 is the serial loop."""
+    throughput_processes: Tuple[int, ...] = (2, 4)
+    """throughput stage: processes sharing the GPU (torchrun's shards, `--throughput-process-workers`
+    workers each): their Python runs without one interpreter lock between them."""
+    throughput_process_workers: int = 4
+    """throughput stage: workers of each process of the `throughput_processes` runs."""
+    throughput_process_configs: Tuple[str, ...] = ("paper", "rounds1")
+    """throughput stage: the configurations run by `throughput_processes` (each run starts its processes,
+    which load the map: seconds of a GPU session)."""
+    throughput_process_queries: int = 256
+    """throughput stage: queries of a `throughput_processes` run (the split repeated; its first
+    `throughput_queries` are compared with the serial loop's): enough that every process's start and end
+    are a small part of its time."""
     throughput_paper: bool = True
     """throughput stage: also the paper's pipeline (one render-and-match round, nothing after it), the
     configuration of #15's first measurement and its 30 queries/s target."""
@@ -311,19 +324,15 @@ def stage_localize(b: Benchmark, res: Results, tm) -> None:
 def stage_throughput(b: Benchmark, res: Results, tm) -> None:
     """Queries per second of the pipelined loop (`localized`) by render-and-match rounds and workers, on
     the query split repeated to `throughput_queries`, with peak GPU memory, the GPU's busy fraction and
-    the pose differences from the serial loop's. A run that fails is recorded with its error."""
-    from dataclasses import replace
-
-    import numpy as np
-
+    the pose differences from the serial loop's; on a GPU also by `throughput_processes` processes sharing
+    it. A run that fails is recorded with its error."""
     from ulfloc_ns.evaluation.metrics import timing_summary
     from ulfloc_ns.localization.batching import batched
     from ulfloc_ns.localization.localizer import LocalizeConfig, Localizer
-    from ulfloc_ns.localization.queries import split_queries
     from ulfloc_ns.localization.run import localized
 
-    base = split_queries(tm.split_outputs("test"))
-    queries = [replace(base[i % len(base)], index=i) for i in range(b.throughput_queries)]
+    queries = repeated_queries(tm, b.throughput_queries)
+    distinct = list({q.path: q for q in queries}.values())
     # The paper's pipeline first: #15's 30 queries/s target is set on it, and a GPU call may end early.
     configs = [("paper", variant_config("paper"))] if b.throughput_paper else []
     for rounds in b.throughput_rounds:  # ns-localize's defaults with `rounds` render-and-match rounds
@@ -342,7 +351,9 @@ def stage_throughput(b: Benchmark, res: Results, tm) -> None:
             runs += [(f"{name}-workers{w}-batch{w}", w, 2, False, w, None) for w in b.throughput_workers if w > 1]
         most = max(b.throughput_workers)
         runs += [(f"{name}-workers{most}-readers1", most, 2, False, 1, 1)] if most > 1 else []
-        if all(res.get("throughput", k) is not None for k, *_ in runs):
+        sharded = [(f"{name}-processes{p}-workers{b.throughput_process_workers}", p)
+                   for p in b.throughput_processes if b.device.startswith("cuda") and name in b.throughput_process_configs]
+        if all(res.get("throughput", k) is not None for k, *_ in runs + sharded):
             continue
         loc = None  # the last configuration's localizer goes before this one's is made: peaks are each run's
         gc.collect()
@@ -353,7 +364,7 @@ def stage_throughput(b: Benchmark, res: Results, tm) -> None:
             loc = Localizer.from_map(tm, b.out / "landmarks" / "kc-gwff.pt", cfg)
             # Warm-up on every distinct query: the reference views' SIFT features are then cached for
             # all runs alike (else the serial run, measured first, pays for filling the cache).
-            for q in queries[: len(base)]:
+            for q in distinct:
                 loc.localize(q)
             return loc
 
@@ -380,13 +391,96 @@ def stage_throughput(b: Benchmark, res: Results, tm) -> None:
             out.update(timing_summary(results))  # each query's latency by stage, workers contending
             poses = [r.pose_w2c for r in results]
             serial = serial if serial is not None else poses
-            diff = [float(np.abs(p - q).max() / max(1.0, np.abs(q).max())) for p, q in zip(poses, serial)
-                    if p is not None and q is not None]
             res.put({**out, "queries": len(queries), "queries_per_second": len(queries) / out["seconds"],
-                     "localized": sum(p is not None for p in poses),
-                     "same_successes": [p is None for p in poses] == [q is None for q in serial],
-                     "max_relative_pose_difference": max(diff, default=0.0),
-                     "median_relative_pose_difference": float(np.median(diff)) if diff else 0.0}, "throughput", key)
+                     **pose_agreement(poses, serial)}, "throughput", key)
+        loc = None  # the processes load maps of their own
+        gc.collect()
+        if b.device.startswith("cuda"):
+            torch.cuda.empty_cache()
+        for key, processes in sharded:
+            if res.get("throughput", key) is not None:
+                continue
+            n = b.throughput_process_queries
+            out = attempt(res, ("throughput", key), {"queries": n},
+                          lambda: sharded_run(b, res, cfg, processes, n, b.out / "throughput" / key))
+            if out is None:
+                continue
+            results = out.pop("results")
+            out.update(timing_summary(results))
+            poses = [r.pose_w2c for r in results][: len(queries)]  # the serial loop's queries
+            res.put({**out, "queries": n, "processes": processes, "workers": b.throughput_process_workers,
+                     **(pose_agreement(poses, serial) if serial is not None else {})}, "throughput", key)
+
+
+def pose_agreement(poses: list, serial: list) -> dict:
+    """How a run's poses ([4,4] or None per query) compare with the serial loop's."""
+    import numpy as np
+
+    diff = [float(np.abs(p - q).max() / max(1.0, np.abs(q).max())) for p, q in zip(poses, serial)
+            if p is not None and q is not None]
+    return {"localized": sum(p is not None for p in poses),
+            "same_successes": [p is None for p in poses] == [q is None for q in serial],
+            "max_relative_pose_difference": max(diff, default=0.0),
+            "median_relative_pose_difference": float(np.median(diff)) if diff else 0.0}
+
+
+def repeated_queries(tm, n: int) -> list:
+    """The map's test split repeated to n queries, each repeat under a name of its own (the outputs are
+    keyed by name)."""
+    from dataclasses import replace
+
+    from ulfloc_ns.localization.queries import split_queries
+
+    base = split_queries(tm.split_outputs("test"))
+    return [replace(base[i % len(base)], index=i, name=f"{i:05d}-{base[i % len(base)].name}") for i in range(n)]
+
+
+def sharded_run(b: Benchmark, res: Results, cfg, processes: int, n: int, out_dir: Path) -> dict:
+    """n throughput queries through `run_queries` by `processes` processes on one GPU (what `torchrun
+    --nproc-per-node N ns-localize localize` does, each process with `throughput_process_workers`
+    workers), timed from their common start: queries/s, each process's peak allocated memory and their
+    sum, the GPU's busy fraction, and the merged results."""
+    from ulfloc_ns.localization.distributed import launch
+    from ulfloc_ns.localization.run import results_of
+
+    shutil.rmtree(out_dir, ignore_errors=True)
+    launch(processes, _shard_process, b, Path(res.get("train", "config")), cfg, n, out_dir)
+    summary = json.loads((out_dir / "summary.json").read_text())
+    peaks = [json.loads((out_dir / f"memory.rank{r}.json").read_text())["peak_allocated_mib"] for r in range(processes)]
+    gpu = json.loads((out_dir / "gpu.json").read_text())
+    return {"results": results_of(out_dir / "results.json"), "seconds": summary["wall_seconds"],
+            "queries_per_second": summary["queries_per_second"], "peak_allocated_mib_per_process": peaks,
+            "peak_allocated_mib": sum(peaks) if None not in peaks else None,
+            "peak_nvidia_smi_mib": gpu.get("peak_nvidia_smi_mib"), "gpu_busy_fraction": gpu.get("gpu_busy_fraction")}
+
+
+def _shard_process(b: Benchmark, config: Path, cfg, n: int, out_dir: Path) -> None:
+    """A process of `sharded_run` (as `ns-localize localize --processes`'s): its map and localizer, a
+    warm-up on every distinct query, then its shard of the throughput queries once every process is ready."""
+    from dataclasses import asdict
+
+    from ulfloc_ns.loading import load_map
+    from ulfloc_ns.localization.distributed import Shard
+    from ulfloc_ns.localization.localizer import Localizer
+    from ulfloc_ns.localization.run import describe_run, run_queries
+
+    shard = Shard.from_env()
+    device = shard.device()
+    tm = load_map(config, device)
+    landmarks = b.out / "landmarks" / "kc-gwff.pt"
+    loc = Localizer.from_map(tm, landmarks, cfg)
+    queries = repeated_queries(tm, n)
+    for q in {q.path: q for q in queries}.values():
+        loc.localize(q)
+    run = describe_run(asdict(cfg), config, tm.checkpoint, tm.step, landmarks, {"split": "test", "repeated": len(queries)})
+    shard.barrier()
+    with GpuMemory(device) as mem:  # rank 0's nvidia-smi samples cover the timed run of all processes
+        run_queries(loc, queries, out_dir, run, workers=b.throughput_process_workers, shard=shard)
+    peak = torch.cuda.max_memory_allocated(device) / 2**20 if device.startswith("cuda") else None
+    write_json(out_dir / f"memory.rank{shard.rank}.json", {"peak_allocated_mib": peak})
+    if shard.rank == 0:
+        write_json(out_dir / "gpu.json", mem.report())
+    shard.close()
 
 
 # train-speed stage: stock splatfacto, ulfloc, and ulfloc with splatfacto's rasterize mode (classic):

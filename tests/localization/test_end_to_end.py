@@ -105,18 +105,24 @@ def test_feature_consistency_diagnostic(localized, tmp_path):
     assert 0 < summary["gwff"]["median"] < 0.5 and 0 < summary["mean"]["median"] < 0.5
 
 
-def test_torchrun_shards_merge_to_single_process_outputs(localized, tmp_path):
+@pytest.mark.parametrize("launcher", ["torchrun", "processes"])
+def test_shards_merge_to_single_process_outputs(localized, tmp_path, launcher):
     """Two gloo processes on the CPU, each localizing half of the queries, give rank 0 the same outputs
-    as the single-process run."""
+    as the single-process run: launched by torchrun, or by `--processes 2`."""
     config_path, lm, run, _, _ = localized
     out = tmp_path / "sharded"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-           "-m", "ulfloc_ns.scripts.localize", "localize", "--load-config", str(config_path), "--landmarks", str(lm),
-           "--output-dir", str(out), "--device", "cpu", "--refine.long-edge", str(REFINE_LONG_EDGE),
-           "--refine.min-inliers", "10", "--mutual", "--min-inliers", "10"]
-    # As many threads per process as the single run had (torchrun would set 1): the same float reductions,
-    # so that no near-tie (a top-k keypoint, a RANSAC sample) can go the other way.
-    env = {**os.environ, "OMP_NUM_THREADS": str(torch.get_num_threads())}
+    args = ["-m", "ulfloc_ns.scripts.localize", "localize", "--load-config", str(config_path), "--landmarks", str(lm),
+            "--output-dir", str(out), "--device", "cpu", "--refine.long-edge", str(REFINE_LONG_EDGE),
+            "--refine.min-inliers", "10", "--mutual", "--min-inliers", "10"]
+    # As many threads per process as the single run had (torchrun would set 1; --processes shares the
+    # parent's out): the same float reductions, so that no near-tie (a top-k keypoint, a RANSAC sample)
+    # can go the other way.
+    threads = torch.get_num_threads()
+    if launcher == "torchrun":
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", *args]
+    else:
+        cmd, threads = [sys.executable, *args, "--processes", "2"], 2 * threads
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     single, merged = json.loads((run / "results.json").read_text()), json.loads((out / "results.json").read_text())

@@ -34,6 +34,15 @@ def test_shards_partition_the_queries():
     assert sorted(sum(taken, [])) == list(range(11)) and taken[1] == [1, 4, 7, 10]
 
 
+def test_more_processes_than_gpus_share_them(monkeypatch):
+    """torchrun's local ranks beyond the GPUs there are wrap round (4 processes on one GPU share it)."""
+    monkeypatch.setattr("torch.cuda.is_available", lambda: True)
+    monkeypatch.setattr("torch.cuda.device_count", lambda: 2)
+    assert [Shard(r, 4, r).device() for r in range(4)] == ["cuda:0", "cuda:1", "cuda:0", "cuda:1"]
+    monkeypatch.setattr("torch.cuda.is_available", lambda: False)
+    assert Shard(1, 2, 1).device() == "cpu"
+
+
 def test_resume_skips_queries_finished_by_any_rank(tmp_path):
     # An interrupted 2-process run: rank 1 finished q1, its line for q3 was cut mid-write.
     done = QueryResult.failed("q1", "input", "done by rank 1", gt_w2c=np.eye(4)).to_json()

@@ -3,17 +3,26 @@
 `ns-localize localize` launched by `torchrun --nproc-per-node N` (or with the multi-node arguments)
 gives process `rank` the queries i with i % world_size == rank. The processes exchange only a barrier
 and their query names, never tensors, so the group is gloo (CPU) whatever the GPUs, with a long
-timeout: one process may finish its shard long after another.
+timeout: one process may finish its shard long after another. More processes than GPUs share them
+(process r on GPU r % count): several processes on one GPU run their Python, and so their small torch
+ops, without one interpreter lock between them. `launch` starts such a group without torchrun
+(`ns-localize localize --processes N`).
 """
 
 from __future__ import annotations
 
 import os
+import socket
+import sys
 from dataclasses import dataclass
 from datetime import timedelta
-from typing import List, Optional, Tuple
+from typing import Callable, List, Optional, Tuple
 
+import torch
 import torch.distributed as dist
+import torch.multiprocessing as mp
+
+from ..common.errors import EXIT_CODE, reported
 
 
 @dataclass(frozen=True)
@@ -31,6 +40,16 @@ class Shard:
             dist.init_process_group("gloo", timeout=timedelta(hours=24))
         return shard
 
+    def device(self) -> str:
+        """This process's torch device: GPU local_rank modulo the GPUs there are, else the CPU."""
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        return f"cuda:{self.local_rank % count}" if count else "cpu"
+
+    def barrier(self) -> None:
+        """Waits for every process (for one start of the clock)."""
+        if self.world_size > 1:
+            dist.barrier()
+
     def takes(self, index: int) -> bool:
         return index % self.world_size == self.rank
 
@@ -45,3 +64,29 @@ class Shard:
     def close(self) -> None:
         if self.world_size > 1 and dist.is_initialized():
             dist.destroy_process_group()
+
+
+def launch(processes: int, fn: Callable[..., object], *args) -> None:
+    """fn(*args) in `processes` new processes grouped as torchrun's local ranks would be (RANK = LOCAL_RANK,
+    WORLD_SIZE, a rendezvous on a free local port), each with its share of this process's torch threads;
+    returns when all have ended. A process that stops on a UserError has printed its one line: this one then
+    exits with the same status."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    threads = max(1, torch.get_num_threads() // processes)
+    try:
+        mp.start_processes(_launched, (processes, port, threads, fn, args), nprocs=processes, join=True,
+                           start_method="spawn")
+    except mp.ProcessExitedException as e:
+        if e.exit_code == EXIT_CODE:
+            sys.exit(EXIT_CODE)
+        raise
+
+
+def _launched(rank: int, world: int, port: int, threads: int, fn: Callable[..., object], args: tuple) -> None:
+    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), LOCAL_WORLD_SIZE=str(world),
+                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.set_num_threads(threads)
+    with reported("ns-localize"):
+        fn(*args)

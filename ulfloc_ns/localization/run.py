@@ -203,9 +203,10 @@ def run_queries(localizer, queries: Sequence[Query], output_dir: Path, run: dict
     Returns:
         the summary (also in summary.json); None on ranks other than 0.
     """
-    t0 = time.perf_counter()
     guard(output_dir, run, write=shard.rank == 0)
     output_dir.mkdir(parents=True, exist_ok=True)
+    shard.barrier()  # the processes' clocks start together, whichever loaded its map last
+    t0 = time.perf_counter()
     done = read_done(output_dir)
     before = set(done)
     log = output_dir / ("results.jsonl" if shard.world_size == 1 else f"results.rank{shard.rank}.jsonl")

@@ -10,8 +10,10 @@
 
 from __future__ import annotations
 
+import json
+import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal, Optional
 
@@ -31,9 +33,9 @@ CONSOLE = Console()
 Flat = tyro.conf.arg(name="")
 
 
-def _progress() -> Progress:
+def _progress(disable: bool = False) -> Progress:
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                    console=CONSOLE)
+                    console=CONSOLE, disable=disable)
 
 
 def _default_landmarks(load_config: Path) -> Path:
@@ -137,6 +139,10 @@ class Localize:
     """Queries localized at once, in threads (one query's PnP, SIFT and reading overlap another's
     rendering and matching); the results do not depend on it. On an H100 (fox x2) 4 gave 2.5 times the
     queries per second of 1, and 16 fewer than 4; on a 2-core CPU 2 and 4 gave the same, 20-25 % more than 1."""
+    processes: int = 1
+    """Processes localizing at once, each with --workers threads and its own copy of the map, sharing the
+    GPU(s) as `torchrun --nproc-per-node N` would: their Python (a query's hundreds of small GPU calls)
+    runs without one interpreter lock between them. The results do not depend on it."""
     read_ahead: int = 2
     """Queries whose images are read and undistorted ahead of the localizer (by one thread per worker, up to 4)."""
     streams: bool = True
@@ -147,7 +153,7 @@ class Localize:
     and --no-streams); poses equal the serial loop's to rounding. Off: it gained nothing on an H100 (fox
     x2: 13.9 queries/s with 4 workers batched by 4, 14.3 without) nor on a 2-core CPU."""
     device: Optional[str] = None
-    """Torch device (default: cuda when available, else cpu; under torchrun cuda:LOCAL_RANK)."""
+    """Torch device (default: cuda when available, else cpu; under torchrun cuda:LOCAL_RANK, modulo the GPUs)."""
     data: Optional[Path] = None
     """Dataset folder, if it moved since training."""
 
@@ -160,8 +166,9 @@ class Localize:
 
         from ..common.cameras import Camera
         from ..common.results import write_json
-        from ..loading import load_map
-        from ..localization.distributed import Shard
+        from ..landmarks.io import Landmarks
+        from ..loading import load_map, read_config
+        from ..localization.distributed import Shard, launch
         from ..localization.localizer import Localizer
         from ..localization.queries import folder_queries, split_queries
         from ..localization.run import check_pipeline, describe_run, results_of, run_queries
@@ -172,8 +179,15 @@ class Localize:
             described = {"folder": str(Path(self.queries).resolve()),
                          "intrinsics": None if self.intrinsics is None else str(self.intrinsics.resolve()), "camera": self.camera}
         check_pipeline(self.streams, self.batch)
+        if self.processes > 1:
+            if "WORLD_SIZE" in os.environ:
+                raise UserError("--processes N and torchrun do not combine: torchrun's --nproc-per-node sets the processes")
+            read_config(self.load_config, self.data)  # bad inputs said once here, not by every process
+            Landmarks.load(self.landmarks or _default_landmarks(self.load_config))
+            launch(self.processes, replace(self, processes=1).main)
+            return json.loads((self.output_dir / "summary.json").read_text())  # rank 0 printed it
         shard = Shard.from_env()
-        device = self.device or (f"cuda:{shard.local_rank}" if torch.cuda.is_available() else "cpu")
+        device = self.device or shard.device()
         tm = load_map(self.load_config, device, self.data)
         if self.queries == "test":  # the dataset is read here only: a folder of photos needs the run folder alone
             queries, described = split_queries(tm.split_outputs("test")), {"split": "test"}
@@ -181,7 +195,7 @@ class Localize:
         pictures = self.output_dir / "pictures" if self.pictures else None
         loc = Localizer.from_map(tm, landmarks, self.settings, self.superpoint_weights, pictures)
         run = describe_run(asdict(self.settings), self.load_config, tm.checkpoint, tm.step, landmarks, described)
-        with _progress() as bar:
+        with _progress(disable=shard.local_rank > 0) as bar:  # one bar per terminal
             task = bar.add_task(f"localizing (process {shard.rank + 1} of {shard.world_size})",
                                 total=sum(shard.takes(q.index) for q in queries))
             summary = run_queries(loc, queries, self.output_dir, run, self.thresholds, self.scene_units,
