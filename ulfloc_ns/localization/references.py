@@ -86,7 +86,8 @@ def sift(image: np.ndarray, long_edge: int, n: int) -> Tuple[np.ndarray, torch.T
     kps, desc = cv2.SIFT_create(nfeatures=n).detectAndCompute(cv2.cvtColor(small, cv2.COLOR_RGB2GRAY), None)
     if desc is None:
         return np.zeros((0, 2)), torch.zeros((0, 128), dtype=torch.float16)
-    xy = (np.array([k.pt for k in kps], np.float64) + 0.5) * np.array([W / size[0], H / size[1]])  # OpenCV: centre at 0
+    # OpenCV's centres at 0; KeyPoint_convert reads the points in C (a Python loop held the GIL 0.7 ms for 1,900)
+    xy = (cv2.KeyPoint_convert(kps).astype(np.float64) + 0.5) * np.array([W / size[0], H / size[1]])
     root = np.sqrt(desc / np.maximum(desc.sum(1, keepdims=True), 1e-12))
     return xy, torch.from_numpy(root).half()
 
