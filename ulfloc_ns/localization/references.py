@@ -238,7 +238,11 @@ def triangulate(views: ViewMatches, min_angle: float) -> Tuple[np.ndarray, np.nd
     slot[order] = np.arange(len(track)) - np.repeat(np.cumsum(counts) - counts, counts)
     # DLT in normalised coordinates: rows x * P[2] - P[0] and y * P[2] - P[1] per observation, zero padded.
     P = views.poses[ref, :3, :]  # [N,3,4]
-    xn = np.einsum("nij,nj->ni", np.linalg.inv(views.Ks)[ref], np.concatenate([xr, np.ones((len(track), 1))], 1))
+    # K^-1 [x,y,1] of an upper-triangular K written out: LAPACK's inverse of the views' [R,3,3] took 4.5 ms
+    # a call here, holding the GIL (OpenBLAS's threads waking beside torch's on a 2-core CPU).
+    K = views.Ks[ref]
+    yn = (xr[:, 1] - K[:, 1, 2]) / K[:, 1, 1]
+    xn = np.stack([(xr[:, 0] - K[:, 0, 2] - K[:, 0, 1] * yn) / K[:, 0, 0], yn], 1)
     A = np.zeros((len(xq), len(views.names), 2, 4))
     A[track, slot, 0] = xn[:, :1] * P[:, 2] - P[:, 0]
     A[track, slot, 1] = xn[:, 1:2] * P[:, 2] - P[:, 1]
