@@ -7,7 +7,7 @@ are continuous pixel coordinates with pixel centres at +0.5; descriptors are L2-
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Optional, Tuple
+from typing import Callable, Dict, Optional, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -76,7 +76,22 @@ class Extractor(torch.nn.Module):
 
     @property
     def device(self) -> torch.device:
-        return next(self.parameters()).device
+        # looked up once: walking the modules for a parameter takes 10 us a call on a 2-core CPU, under the GIL
+        if "device" not in self.derived:
+            self.derived["device"] = next(self.parameters()).device
+        return self.derived["device"]
+
+    @property
+    def derived(self) -> Dict[str, object]:
+        """What is derived from the weights once (their device, XFeat's flattened layers): dropped when
+        the module is moved or cast."""
+        if "_derived" not in self.__dict__:
+            self.__dict__["_derived"] = {}
+        return self.__dict__["_derived"]
+
+    def _apply(self, fn, *args, **kwargs):
+        self.__dict__["_derived"] = {}
+        return super()._apply(fn, *args, **kwargs)
 
 
 def resize_long_edge(images: Tensor, long_edge: Optional[int]) -> Tensor:
