@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 import torch
 
+from ..common.arrays import unique_rows
 from ..common.cameras import Camera, turned
 from ..common.errors import UserError
 from ..common.geometry import SimilarityTransform
@@ -245,7 +246,7 @@ class Localizer:
             return Coarse(None, stats, none, ("coarse", f"coarse PnP failed on {len(m.ids)} matches"))
         stats.update(inliers=res.num_inliers, iterations=res.iterations)
         inl = m.p2d[res.inliers]
-        distinct = min(len(np.unique(m.ids[res.inliers])), len(np.unique(np.round(inl, 1), axis=0)))
+        distinct = min(len(np.unique(m.ids[res.inliers])), len(unique_rows(np.round(inl, 1))[0]))
         hull = cv2.contourArea(cv2.convexHull(inl.astype(np.float32))) if len(inl) >= 3 else 0.0
         stats.update(distinct_inliers=distinct, spread=hull / (W * H))
         if distinct < self.cfg.min_inliers:

@@ -30,6 +30,7 @@ import numpy as np
 import pycolmap
 import torch
 
+from ..common.arrays import unique_rows
 from ..common.blocks import ColumnArgmax, similarity_blocks
 from ..common.device import to_device
 from ..common.errors import UserError
@@ -227,12 +228,11 @@ def triangulate(views: ViewMatches, min_angle: float) -> Tuple[np.ndarray, np.nd
     [T] (pixels), only those in front of their views and with rays at least `min_angle` degrees apart."""
     # A keypoint's matches carry the very same coordinates. SIFT puts keypoints of several orientations
     # at one place, so one place can be matched twice in a view: its first match there is kept.
-    first = np.unique(np.concatenate([views.xq, views.ref[:, None]], 1), axis=0, return_index=True)[1]
+    first = unique_rows(np.concatenate([views.xq, views.ref[:, None]], 1))[1]
     if len(first) == 0:
         return np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0)
     xr, ref = views.xr[first], views.ref[first]
-    xq, track, counts = np.unique(views.xq[first], axis=0, return_inverse=True, return_counts=True)
-    track = track.ravel()
+    xq, _, track, counts = unique_rows(views.xq[first])
     order = np.argsort(track, kind="stable")
     slot = np.empty(len(track), int)
     slot[order] = np.arange(len(track)) - np.repeat(np.cumsum(counts) - counts, counts)
