@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from ulfloc_ns.loading import load_map
-from ulfloc_ns.localization.batching import Batcher, batched
+from ulfloc_ns.localization.batching import Batcher, _BatchedRenderer, batched
 from ulfloc_ns.localization.localizer import Localizer
 from ulfloc_ns.localization.queries import split_queries
 from ulfloc_ns.localization.run import localized as localized_loop
@@ -61,6 +61,24 @@ def test_a_lone_call_runs_on_its_own_inputs_and_errors_reach_every_caller():
     b = Batcher(boom, max_batch=2, wait_s=2.0)
     out = _concurrently(lambda x: b("k", x), [(torch.ones(1, 2),), (torch.ones(1, 2),)])
     assert all(isinstance(e, ValueError) and str(e) == "batch of 2" for e in out)
+
+
+def test_batched_renders_meet_on_the_maps_device():
+    """Callers hand viewmats and Ks from the host or from the map's device (on a GPU: render-and-match
+    and direct alignment): a batch of both reaches the map on its device, each caller gets its rows.
+    The meta device stands in for a GPU."""
+    class Map:
+        device, seen = torch.device("meta"), []
+
+        def render(self, v, K, W, H, mode, sh_degree):
+            self.seen.append((len(v), v.device.type, K.device.type))
+            return torch.zeros(len(v), H, W, 4, device=v.device), torch.zeros(len(v), H, W, 1, device=v.device)
+
+    m = Map()
+    renderer = _BatchedRenderer(m, max_batch=2, wait_s=2.0)
+    calls = [(torch.eye(4)[None], torch.eye(3)[None]), (torch.eye(4, device="meta")[None], torch.eye(3)[None])]
+    out = _concurrently(lambda v, K: renderer.render(v, K, 8, 6), calls)
+    assert m.seen == [(2, "meta", "meta")] and all(r[0].shape == (1, 6, 8, 4) for r in out), out
 
 
 def test_batched_localization_gives_the_serial_loops_poses(localized):

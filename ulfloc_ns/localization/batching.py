@@ -21,6 +21,8 @@ from typing import Callable, Dict, Hashable, Iterator, List, Optional, Tuple
 import torch
 from torch import Tensor
 
+from ..common.device import to_device
+
 WAIT_S = 0.002
 """How long the first call of a batch waits for others: a few kernel launches' worth, on a GPU."""
 
@@ -97,10 +99,15 @@ class _BatchedRenderer:
     size, mode and SH degree go to the rasterizer as one batch of cameras. The batch's meta is not kept."""
 
     def __init__(self, model, max_batch: int, wait_s: float):
+        self.device = model.device
         self.batcher = Batcher(lambda key, v, K: model.render(v, K, *key)[:2], max_batch, wait_s)
 
     def render(self, viewmats: Tensor, Ks: Tensor, width: int, height: int, render_mode: str = "RGB+ED",
                sh_degree: Optional[int] = None):
+        # On the map's device before they meet (the copy render_gaussians would make): callers pass them
+        # from either side (render-and-match a K from the host, direct alignment one on the GPU), and one
+        # batch concatenates them.
+        viewmats, Ks = to_device(viewmats, self.device), to_device(Ks, self.device)
         render, alpha = self.batcher((width, height, render_mode, sh_degree), viewmats, Ks)
         return render, alpha, {}
 
