@@ -78,7 +78,7 @@ class Benchmark:
     """throughput stage: render-and-match rounds to measure (direct alignment as ns-localize's default)."""
     throughput_workers: Tuple[int, ...] = (1, 4, 16)
     """throughput stage: queries in flight (ns-localize --workers); 1 is the serial loop."""
-    throughput_processes: Tuple[int, ...] = (2, 4)
+    throughput_processes: Tuple[int, ...] = (2, 3, 4)
     """throughput stage: processes sharing the GPU (torchrun's shards, `--throughput-process-workers`
     workers each): their Python runs without one interpreter lock between them."""
     throughput_process_workers: int = 4
@@ -444,11 +444,16 @@ def sharded_run(b: Benchmark, res: Results, cfg, processes: int, n: int, out_dir
     from ulfloc_ns.localization.run import results_of
 
     shutil.rmtree(out_dir, ignore_errors=True)
+    t0 = time.perf_counter()
     launch(processes, _shard_process, b, Path(res.get("train", "config")), cfg, n, out_dir)
+    launched = time.perf_counter() - t0
     summary = json.loads((out_dir / "summary.json").read_text())
     peaks = [json.loads((out_dir / f"memory.rank{r}.json").read_text())["peak_allocated_mib"] for r in range(processes)]
     gpu = json.loads((out_dir / "gpu.json").read_text())
+    # start_seconds: the processes' start (imports, map, warm-up on the distinct queries) and end, what
+    # --processes costs beyond the timed run
     return {"results": results_of(out_dir / "results.json"), "seconds": summary["wall_seconds"],
+            "start_seconds": launched - summary["wall_seconds"],
             "queries_per_second": summary["queries_per_second"], "peak_allocated_mib_per_process": peaks,
             "peak_allocated_mib": sum(peaks) if None not in peaks else None,
             "peak_nvidia_smi_mib": gpu.get("peak_nvidia_smi_mib"), "gpu_busy_fraction": gpu.get("gpu_busy_fraction")}

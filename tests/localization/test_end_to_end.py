@@ -70,7 +70,7 @@ def test_refinement_recovers_perturbed_poses(localized):
     assert t < 0.025 and r < 1.0, errors
 
 
-def test_outputs_round_trip_and_resume(localized):
+def test_outputs_round_trip_and_resume(localized, monkeypatch):
     config_path, lm, run, summary, loc = localized
     results = json.loads((run / "results.json").read_text())
     poses = read_poses(run / "poses.txt")
@@ -88,8 +88,12 @@ def test_outputs_round_trip_and_resume(localized):
     run_json = json.loads((run / "run.json").read_text())
     assert run_json["settings"]["refine"]["iters"] == RefineConfig().iters and len(run_json["landmarks"]["sha256"]) == 64
     lines = (run / "results.jsonl").read_text().splitlines()
+    # As on a GPU, --processes's default counts the queries left: none when resuming a finished run.
+    left = []
+    monkeypatch.setattr("torch.cuda.is_available", lambda: True)
+    monkeypatch.setattr("ulfloc_ns.localization.distributed.default_processes", lambda n, device: left.append(n) or 1)
     again = loc.main()  # resumes: nothing is recomputed
-    assert (run / "results.jsonl").read_text().splitlines() == lines
+    assert left == [0] and (run / "results.jsonl").read_text().splitlines() == lines
     assert again["final"] == summary["final"]
     ev = Evaluate(run / "poses.txt", load_config=config_path).main()
     assert (run / "evaluation.json").is_file() and json.loads((run / "summary.json").read_text())["final"] == summary["final"]

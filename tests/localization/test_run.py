@@ -8,7 +8,7 @@ import pytest
 from ulfloc_ns.common.errors import UserError
 from ulfloc_ns.common.queries import Query
 from ulfloc_ns.common.results import QueryResult
-from ulfloc_ns.localization.distributed import Shard
+from ulfloc_ns.localization.distributed import Shard, default_processes
 from ulfloc_ns.localization.run import _append, run_queries
 
 RUN = {"version": "test", "settings": {"refine": {"iters": 1}}, "queries": {"split": "test"}}
@@ -41,6 +41,24 @@ def test_more_processes_than_gpus_share_them(monkeypatch):
     assert [Shard(r, 4, r).device() for r in range(4)] == ["cuda:0", "cuda:1", "cuda:0", "cuda:1"]
     monkeypatch.setattr("torch.cuda.is_available", lambda: False)
     assert Shard(1, 2, 1).device() == "cpu"
+
+
+def test_processes_default_to_several_per_gpu_for_long_query_lists(monkeypatch):
+    """--processes's default: 4 per GPU (all on a named GPU), at most one per 4 CPU cores, only on CUDA
+    for 500 queries or more and never under torchrun."""
+    monkeypatch.delenv("WORLD_SIZE", raising=False)
+    monkeypatch.setattr("torch.cuda.is_available", lambda: True)
+    monkeypatch.setattr("torch.cuda.device_count", lambda: 2)
+    monkeypatch.setattr("os.cpu_count", lambda: 64)
+    assert [default_processes(n, None) for n in (499, 500, 5000)] == [1, 8, 8]
+    assert default_processes(500, "cuda:1") == 4 and default_processes(500, "cpu") == 1
+    monkeypatch.setattr("os.cpu_count", lambda: 12)
+    assert default_processes(500, None) == 3
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    assert default_processes(500, None) == 1
+    monkeypatch.delenv("WORLD_SIZE")
+    monkeypatch.setattr("torch.cuda.is_available", lambda: False)
+    assert default_processes(5000, None) == 1
 
 
 def test_resume_skips_queries_finished_by_any_rank(tmp_path):

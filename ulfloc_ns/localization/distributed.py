@@ -25,6 +25,28 @@ import torch.multiprocessing as mp
 from ..common.errors import EXIT_CODE, reported
 
 
+PROCESSES_PER_GPU = 4
+"""`--processes`'s default per GPU for long query lists: on an H200 host (session 34, fox x2, 4 workers
+each, ns-localize's defaults; 64 queries with 1 process, 256 with more) 1 / 2 / 4 processes gave 17.1 /
+28.8 / 32.5 queries/s, the paper's pipeline 31.9 / 79.9 / 86.1, poses the same."""
+MIN_QUERIES_FOR_PROCESSES = 500
+"""Queries left to localize from which `--processes` defaults to more than 1: each process imports torch
+and nerfstudio, loads the map and fills its own cache of reference-view features (2 processes added 2.5 to
+11 s to the demo's wall on a 2-core CPU, by its load), which 17 -> 32 queries/s repays after 90 to 400
+queries."""
+
+
+def default_processes(queries_left: int, device: Optional[str]) -> int:
+    """`--processes`'s default: PROCESSES_PER_GPU per GPU (all on `device` when one is named), at most one
+    per 4 CPU cores (each runs 4 workers and their readers), for at least MIN_QUERIES_FOR_PROCESSES queries
+    on CUDA outside torchrun; else 1."""
+    cuda = torch.cuda.is_available() and (device is None or device.startswith("cuda"))
+    if not cuda or "WORLD_SIZE" in os.environ or queries_left < MIN_QUERIES_FOR_PROCESSES:
+        return 1
+    gpus = 1 if device is not None else torch.cuda.device_count()
+    return max(1, min(PROCESSES_PER_GPU * gpus, (os.cpu_count() or 1) // 4))
+
+
 @dataclass(frozen=True)
 class Shard:
     rank: int = 0

@@ -139,10 +139,13 @@ class Localize:
     """Queries localized at once, in threads (one query's PnP, SIFT and reading overlap another's
     rendering and matching); the results do not depend on it. On an H100 (fox x2) 4 gave 2.5 times the
     queries per second of 1, and 16 fewer than 4; on a 2-core CPU 2 and 4 gave the same, 20-25 % more than 1."""
-    processes: int = 1
+    processes: Optional[int] = None
     """Processes localizing at once, each with --workers threads and its own copy of the map, sharing the
     GPU(s) as `torchrun --nproc-per-node N` would: their Python (a query's hundreds of small GPU calls)
-    runs without one interpreter lock between them. The results do not depend on it."""
+    runs without one interpreter lock between them. The results do not depend on it. Default: 4 per GPU
+    (at most one per 4 CPU cores) when at least 500 queries are left to localize on a GPU, else 1; on an
+    H200 host 4 gave 1.9 times the queries per second of 1 (fox x2), with 4 copies of the map and of
+    the per-query buffers in GPU memory (2.2 GB allocated at the peak in all, against 0.8 for one process)."""
     read_ahead: int = 2
     """Queries whose images are read and undistorted ahead of the localizer (by one thread per worker, up to 4)."""
     streams: bool = True
@@ -167,11 +170,11 @@ class Localize:
         from ..common.cameras import Camera
         from ..common.results import write_json
         from ..landmarks.io import Landmarks
-        from ..loading import load_map, read_config
-        from ..localization.distributed import Shard, launch
+        from ..loading import load_dataparser, load_map, read_config
+        from ..localization.distributed import Shard, default_processes, launch
         from ..localization.localizer import Localizer
         from ..localization.queries import folder_queries, split_queries
-        from ..localization.run import check_pipeline, describe_run, results_of, run_queries
+        from ..localization.run import check_pipeline, describe_run, read_done, results_of, run_queries
 
         if self.queries != "test":  # before the map loads: a wrong folder or camera is said at once
             camera = Camera.from_hloc(self.camera) if self.camera is not None else None
@@ -179,12 +182,20 @@ class Localize:
             described = {"folder": str(Path(self.queries).resolve()),
                          "intrinsics": None if self.intrinsics is None else str(self.intrinsics.resolve()), "camera": self.camera}
         check_pipeline(self.streams, self.batch)
-        if self.processes > 1:
+        processes = self.processes
+        if processes is None:
+            processes = 1
+            if torch.cuda.is_available() and "WORLD_SIZE" not in os.environ:  # else the query count is not needed
+                if self.queries == "test":
+                    queries = split_queries(load_dataparser(self.load_config, self.data).get_dataparser_outputs("test"))
+                done = read_done(self.output_dir)
+                processes = default_processes(sum(q.name not in done for q in queries), self.device)
+        if processes > 1:
             if "WORLD_SIZE" in os.environ:
                 raise UserError("--processes N and torchrun do not combine: torchrun's --nproc-per-node sets the processes")
             read_config(self.load_config, self.data)  # bad inputs said once here, not by every process
             Landmarks.load(self.landmarks or _default_landmarks(self.load_config))
-            launch(self.processes, replace(self, processes=1).main)
+            launch(processes, replace(self, processes=1).main)
             return json.loads((self.output_dir / "summary.json").read_text())  # rank 0 printed it
         shard = Shard.from_env()
         device = self.device or shard.device()
