@@ -342,15 +342,15 @@ def stage_throughput(b: Benchmark, res: Results, tm) -> None:
     for name, cfg in configs:
         # The serial loop (nothing read ahead) first: the reference for speed and poses. On a GPU, the
         # pipelined runs again with a CUDA stream per worker (`localized(streams=True)`), and with the
-        # workers' network calls and renders batched (`batch`, as many as there are workers). The most
-        # workers run once more with a single thread reading the images (before session 31's pool).
+        # workers' network calls and renders batched (`batch`, as many as there are workers). Each number
+        # of workers runs once more with a single thread reading the images (before session 31's pool).
         runs = [(f"{name}-serial", 1, 0, False, 1, None)] + [(f"{name}-workers{w}", w, 2, False, 1, None)
                                                              for w in b.throughput_workers]
         if b.device.startswith("cuda"):
             runs += [(f"{name}-workers{w}-streams", w, 2, True, 1, None) for w in b.throughput_workers if w > 1]
             runs += [(f"{name}-workers{w}-batch{w}", w, 2, False, w, None) for w in b.throughput_workers if w > 1]
-        most = max(b.throughput_workers)
-        runs += [(f"{name}-workers{most}-readers1", most, 2, False, 1, 1)] if most > 1 else []
+        # (session 34's H200 host, the paper's pipeline with 16 workers: 18.6 queries/s with 4 readers, 39.7 with one)
+        runs += [(f"{name}-workers{w}-readers1", w, 2, False, 1, 1) for w in b.throughput_workers if w > 1]
         sharded = [(f"{name}-processes{p}-workers{b.throughput_process_workers}", p)
                    for p in b.throughput_processes if b.device.startswith("cuda") and name in b.throughput_process_configs]
         if all(res.get("throughput", k) is not None for k, *_ in runs + sharded):
