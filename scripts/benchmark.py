@@ -64,6 +64,8 @@ class Benchmark:
     dataparser: Parser
     out: Path = Path("bench")
     steps: int = 30000
+    rasterize_mode: Optional[Literal["classic", "antialiased"]] = None
+    """train stage: the map's rasterize mode (default: ulfloc's, antialiased); classic is splatfacto's."""
     stages: Tuple[Stage, ...] = ("train", "landmarks", "localize", "consistency", "peer")
     variants: Tuple[str, ...] = tuple(LOCALIZE_VARIANTS)
     """Localization variants to run (see LOCALIZE_VARIANTS; the first is ns-localize's defaults); their
@@ -232,6 +234,8 @@ def stage_train(b: Benchmark, res: Results) -> None:
     from ulfloc_ns.training import make_config, setup_trainer
 
     cfg = make_config(b.dataparser, b.out / "runs", max_steps=b.steps, device=b.device)
+    if b.rasterize_mode is not None:
+        cfg.pipeline.model.rasterize_mode = b.rasterize_mode
 
     def run() -> dict:
         trainer = setup_trainer(cfg)

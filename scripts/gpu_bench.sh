@@ -7,8 +7,9 @@
 #    pipelined loop's queries/s on that map (0/1/3 render-and-match rounds with the other defaults, and the
 #    paper's pipeline, each x 1/4/16 workers, with and without a CUDA stream per worker; peak memory, GPU
 #    busy fraction) and stock splatfacto's training speed beside ulfloc's and ulfloc's in splatfacto's
-#    classic rasterize mode (3,000 iterations each, then 300 of each under cProfile), and the ops and host
-#    syncs of 50 ulfloc iterations and of 8 fox queries (scripts/op_counts.py);
+#    classic rasterize mode (3,000 iterations each, then 300 of each under cProfile), a fox map in the classic
+#    mode localized with the defaults, and the ops and host syncs of 50 ulfloc iterations and of 8 fox
+#    queries (scripts/op_counts.py);
 # 2. `ns-localize demo` on the GPU (3,000 steps); 3. on fox and on the real 7-Scenes redkitchen subset
 #    (.data/redkitchen, from scripts/slim_7scenes.py): the method, the same without the reference-view
 #    refinement, the fast path (only that stage after the coarse pose) and the paper's pipeline, then the
@@ -47,6 +48,10 @@ python3 scripts/benchmark.py --stages throughput "${FOX[@]}"
 stamp fox_throughput
 python3 scripts/benchmark.py --stages train-speed "${FOX[@]}"
 stamp train_speed
+# splatfacto's classic rasterize mode trains 8-12 % faster (session 34): does it localize as well?
+python3 scripts/benchmark.py --variants ulfloc "${STAGES[@]}" --rasterize-mode classic --out .bench/fox-classic \
+  --steps "${FOX_STEPS:-30000}" --scene-units posed-colmap-data --data .data/fox2 --cache-dir .bench/cache-fox
+stamp fox_classic
 [ -f .bench/train_ops.json ] || python3 scripts/op_counts.py train --data .data/fox2 --warmup-steps 120 --steps 50 \
   --out .bench/train_ops.json --runs .bench/ops-runs > .bench/train_ops.log 2>&1
 [ -f .bench/localize_ops.json ] || python3 scripts/op_counts.py localize --config \
