@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from datetime import timedelta
 from typing import Callable, List, Optional, Tuple
 
+import cv2
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
@@ -90,13 +91,14 @@ class Shard:
 
 def launch(processes: int, fn: Callable[..., object], *args) -> None:
     """fn(*args) in `processes` new processes grouped as torchrun's local ranks would be (RANK = LOCAL_RANK,
-    WORLD_SIZE, a rendezvous on a free local port), each with its share of this process's torch threads;
+    WORLD_SIZE, a rendezvous on a free local port), each with its share of this process's torch threads
+    and of OpenCV's (SIFT of the reference views, undistortion);
     returns when all have ended. A process that stops on a UserError has printed its one line: this one then
     exits with the same status."""
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
-    threads = max(1, torch.get_num_threads() // processes)
+    threads = max(1, torch.get_num_threads() // processes)  # processes x threads = this process's threads (the cores)
     try:
         mp.start_processes(_launched, (processes, port, threads, fn, args), nprocs=processes, join=True,
                            start_method="spawn")
@@ -110,5 +112,6 @@ def _launched(rank: int, world: int, port: int, threads: int, fn: Callable[..., 
     os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), LOCAL_WORLD_SIZE=str(world),
                       MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     torch.set_num_threads(threads)
+    cv2.setNumThreads(threads)
     with reported("ns-localize"):
         fn(*args)
