@@ -88,12 +88,13 @@ def test_outputs_round_trip_and_resume(localized, monkeypatch):
     run_json = json.loads((run / "run.json").read_text())
     assert run_json["settings"]["refine"]["iters"] == RefineConfig().iters and len(run_json["landmarks"]["sha256"]) == 64
     lines = (run / "results.jsonl").read_text().splitlines()
-    # As on a GPU, --processes's default counts the queries left: none when resuming a finished run.
-    left = []
-    monkeypatch.setattr("torch.cuda.is_available", lambda: True)
-    monkeypatch.setattr("ulfloc_ns.localization.distributed.default_processes", lambda n, device: left.append(n) or 1)
+    # As on a GPU, where enough queries would start processes, --processes's default counts the queries
+    # left: none when resuming a finished run.
+    asked = []
+    monkeypatch.setattr("ulfloc_ns.localization.distributed.default_processes",
+                        lambda n, device: asked.append(n) or (4 if n >= 500 else 1))
     again = loc.main()  # resumes: nothing is recomputed
-    assert left == [0] and (run / "results.jsonl").read_text().splitlines() == lines
+    assert asked == [500, 0] and (run / "results.jsonl").read_text().splitlines() == lines
     assert again["final"] == summary["final"]
     ev = Evaluate(run / "poses.txt", load_config=config_path).main()
     assert (run / "evaluation.json").is_file() and json.loads((run / "summary.json").read_text())["final"] == summary["final"]

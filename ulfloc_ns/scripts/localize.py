@@ -171,7 +171,7 @@ class Localize:
         from ..common.results import write_json
         from ..landmarks.io import Landmarks
         from ..loading import load_dataparser, load_map, read_config
-        from ..localization.distributed import Shard, default_processes, launch
+        from ..localization.distributed import MIN_QUERIES_FOR_PROCESSES, Shard, default_processes, launch
         from ..localization.localizer import Localizer
         from ..localization.queries import folder_queries, split_queries
         from ..localization.run import check_pipeline, describe_run, read_done, results_of, run_queries
@@ -185,7 +185,7 @@ class Localize:
         processes = self.processes
         if processes is None:
             processes = 1
-            if torch.cuda.is_available() and "WORLD_SIZE" not in os.environ:  # else the query count is not needed
+            if default_processes(MIN_QUERIES_FOR_PROCESSES, self.device) > 1:  # a long list would start processes: count what is left
                 if self.queries == "test":
                     queries = split_queries(load_dataparser(self.load_config, self.data).get_dataparser_outputs("test"))
                 done = read_done(self.output_dir)
