@@ -15,6 +15,8 @@ from typing import Dict, Tuple, Type
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanager, FullImageDatamanagerConfig
 
+from .common.device import to_device
+
 
 @dataclass
 class UlflocDatamanagerConfig(FullImageDatamanagerConfig):
@@ -36,7 +38,9 @@ class UlflocDatamanager(FullImageDatamanager):
         if len(self.train_unseen_cameras) == 0:
             self.train_unseen_cameras = self.sample_train_cameras()
         data = self.cached_train[image_idx].copy()  # a new dict: the cached one is not mutated
-        data["image"] = data["image"].to(self.device)
+        # Over 500 training images nerfstudio caches them pinned in host memory: copied without waiting
+        # for the GPU (a plain .to from pinned memory waits for the copy)
+        data["image"] = to_device(data["image"], self.device)
         if image_idx not in self._cameras:
             camera = self.train_cameras[image_idx : image_idx + 1].to(self.device)
             camera.metadata = {**(camera.metadata or {}), "cam_idx": image_idx}
