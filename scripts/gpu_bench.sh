@@ -22,7 +22,7 @@ stamp() { echo "$(date +%s) $*" >> .bench/steps.log; }
 stamp start "$(nvidia-smi --query-gpu=name --format=csv,noheader)"
 if [ "${BENCH:-full}" = quick ]; then  # a device budget of minutes: #15's pipelined loop on a small fox map
   python3 scripts/benchmark.py --variants ulfloc --stages train landmarks throughput --throughput-rounds 1 \
-    --throughput-workers 4 16 --throughput-queries 32 --no-throughput-paper --out .bench/quick \
+    --throughput-workers 4 16 --throughput-queries 32 --no-throughput-paper --throughput-processes 4 --out .bench/quick \
     --steps "${FOX_STEPS:-1000}" --scene-units posed-colmap-data --data .data/fox2 --cache-dir .bench/cache-quick
   stamp quick
   python3 scripts/op_counts.py localize --config "$(ls .bench/quick/runs/ulfloc/ulfloc/*/config.yml | head -1)" \
