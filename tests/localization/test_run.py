@@ -1,6 +1,7 @@
 """The run folder without a map (a stub localizer): shards, resuming, run.json, the lock, strict JSON."""
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -44,14 +45,21 @@ def test_more_processes_than_gpus_share_them(monkeypatch):
 
 
 def test_processes_default_to_several_per_gpu_for_long_query_lists(monkeypatch):
-    """--processes's default: 4 per GPU (all on a named GPU), at most one per 4 CPU cores, only on CUDA
-    for 500 queries or more and never under torchrun."""
+    """--processes's default: 4 per GPU (all on a named GPU), fewer on a GPU with little memory, at most one
+    per 4 CPU cores, only on CUDA for 500 queries or more and never under torchrun."""
+    memory = {0: 80e9, 1: 80e9}
     monkeypatch.delenv("WORLD_SIZE", raising=False)
     monkeypatch.setattr("torch.cuda.is_available", lambda: True)
     monkeypatch.setattr("torch.cuda.device_count", lambda: 2)
+    monkeypatch.setattr("torch.cuda.get_device_properties", lambda i: SimpleNamespace(total_memory=int(memory[i])))
     monkeypatch.setattr("os.cpu_count", lambda: 64)
     assert [default_processes(n, None) for n in (499, 500, 5000)] == [1, 8, 8]
     assert default_processes(500, "cuda:1") == 4 and default_processes(500, "cpu") == 1
+    memory[1] = 12e9  # 11.2 GiB: room for 2 processes of 4 GiB, on each GPU (the smallest decides)
+    assert default_processes(500, "cuda:1") == 2 and default_processes(500, None) == 4
+    memory[1] = 8e9
+    assert default_processes(500, "cuda:1") == 1 and default_processes(500, "cuda") == 4
+    memory[1] = 80e9
     monkeypatch.setattr("os.cpu_count", lambda: 12)
     assert default_processes(500, None) == 3
     monkeypatch.setenv("WORLD_SIZE", "2")

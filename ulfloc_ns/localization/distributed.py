@@ -30,6 +30,10 @@ PROCESSES_PER_GPU = 4
 """`--processes`'s default per GPU for long query lists: on an H200 host (session 34, fox x2, 4 workers
 each, ns-localize's defaults; 64 queries with 1 process, 256 with more) 1 / 2 / 4 processes gave 17.1 /
 28.8 / 32.5 queries/s, the paper's pipeline 31.9 / 79.9 / 86.1, poses the same."""
+GIB_PER_PROCESS = 4
+"""GPU memory that `--processes`'s default leaves each process: nvidia-smi grew by 2.8 GB a process from 2
+to 4 processes (session 34: its CUDA context, map, buffers and PyTorch's cache of blocks), so a 12 GB
+GPU gets 2, a 16 GB one 3, 24 GB and more PROCESSES_PER_GPU."""
 MIN_QUERIES_FOR_PROCESSES = 500
 """Queries left to localize from which `--processes` defaults to more than 1: each process imports torch
 and nerfstudio, loads the map and fills its own cache of reference-view features (2 processes added 2.5 to
@@ -38,14 +42,18 @@ queries."""
 
 
 def default_processes(queries_left: int, device: Optional[str]) -> int:
-    """`--processes`'s default: PROCESSES_PER_GPU per GPU (all on `device` when one is named), at most one
-    per 4 CPU cores (each runs 4 workers and their readers), for at least MIN_QUERIES_FOR_PROCESSES queries
-    on CUDA outside torchrun; else 1."""
+    """`--processes`'s default: PROCESSES_PER_GPU per GPU (all on `device` when one is named), fewer where
+    the smallest GPU has less than GIB_PER_PROCESS for each, at most one per 4 CPU cores (each runs 4
+    workers and their readers), for at least MIN_QUERIES_FOR_PROCESSES queries on CUDA outside torchrun;
+    else 1. It reads the GPUs' properties and allocates nothing, so that this process holds no GPU memory
+    while its children run (not checked on a GPU)."""
     cuda = torch.cuda.is_available() and (device is None or device.startswith("cuda"))
     if not cuda or "WORLD_SIZE" in os.environ or queries_left < MIN_QUERIES_FOR_PROCESSES:
         return 1
-    gpus = 1 if device is not None else torch.cuda.device_count()
-    return max(1, min(PROCESSES_PER_GPU * gpus, (os.cpu_count() or 1) // 4))
+    gpus = [torch.device(device).index or 0] if device is not None else list(range(torch.cuda.device_count()))
+    memory = min(torch.cuda.get_device_properties(i).total_memory for i in gpus)
+    per_gpu = max(1, min(PROCESSES_PER_GPU, memory // (GIB_PER_PROCESS << 30)))
+    return max(1, min(per_gpu * len(gpus), (os.cpu_count() or 1) // 4))
 
 
 @dataclass(frozen=True)

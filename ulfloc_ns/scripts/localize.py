@@ -143,9 +143,11 @@ class Localize:
     """Processes localizing at once, each with --workers threads and its own copy of the map, sharing the
     GPU(s) as `torchrun --nproc-per-node N` would: their Python (a query's hundreds of small GPU calls)
     runs without one interpreter lock between them. The results do not depend on it. Default: 4 per GPU
-    (at most one per 4 CPU cores) when at least 500 queries are left to localize on a GPU, else 1; on an
-    H200 host 4 gave 1.9 times the queries per second of 1 (fox x2), with 4 copies of the map and of
-    the per-query buffers in GPU memory (2.2 GB allocated at the peak in all, against 0.8 for one process)."""
+    (one per 4 GB of the GPU's memory, one per 4 CPU cores, at most) when at least 500 queries are left
+    to localize on a GPU, else 1; on an H200 host 4 gave 1.9 times the queries per second of 1 (fox x2),
+    with 4 copies of the map and of the per-query buffers in GPU memory (2.2 GB allocated at the peak in
+    all, against 0.8 for one process; nvidia-smi, which counts each process's CUDA context and PyTorch's
+    cache too, grew by 2.8 GB a process)."""
     read_ahead: int = 2
     """Queries whose images are read and undistorted ahead of the localizer (by one thread per worker, up to 4)."""
     streams: bool = True
