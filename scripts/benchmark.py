@@ -355,8 +355,11 @@ def stage_throughput(b: Benchmark, res: Results, tm) -> None:
             runs += [(f"{name}-workers{w}-batch{w}", w, 2, False, w, None) for w in b.throughput_workers if w > 1]
         # (session 34's H200 host, the paper's pipeline with 16 workers: 18.6 queries/s with 4 readers, 39.7 with one)
         runs += [(f"{name}-workers{w}-readers1", w, 2, False, 1, 1) for w in b.throughput_workers if w > 1]
-        sharded = [(f"{name}-processes{p}-workers{b.throughput_process_workers}", p)
+        sharded = [(f"{name}-processes{p}-workers{b.throughput_process_workers}", p, True)
                    for p in b.throughput_processes if b.device.startswith("cuda") and name in b.throughput_process_configs]
+        # the most processes once more without streams: a stream's blocks are cached apart from the others'
+        # (session 34: nvidia-smi grew by 2.8 GB a process, 0.56 GB of it allocated)
+        sharded += [(f"{key}-nostreams", p, False) for key, p, _ in sharded[-1:]]
         if all(res.get("throughput", k) is not None for k, *_ in runs + sharded):
             continue
         loc = None  # the last configuration's localizer goes before this one's is made: peaks are each run's
@@ -401,18 +404,18 @@ def stage_throughput(b: Benchmark, res: Results, tm) -> None:
         gc.collect()
         if b.device.startswith("cuda"):
             torch.cuda.empty_cache()
-        for key, processes in sharded:
+        for key, processes, streams in sharded:
             if res.get("throughput", key) is not None:
                 continue
             n = b.throughput_process_queries
             out = attempt(res, ("throughput", key), {"queries": n},
-                          lambda: sharded_run(b, res, cfg, processes, n, b.out / "throughput" / key))
+                          lambda: sharded_run(b, res, cfg, processes, n, b.out / "throughput" / key, streams))
             if out is None:
                 continue
             results = out.pop("results")
             out.update(timing_summary(results))
             poses = [r.pose_w2c for r in results][: len(queries)]  # the serial loop's queries
-            res.put({**out, "queries": n, "processes": processes, "workers": b.throughput_process_workers,
+            res.put({**out, "queries": n, "processes": processes, "workers": b.throughput_process_workers, "streams": streams,
                      **(pose_agreement(poses, serial) if serial is not None else {})}, "throughput", key)
 
 
@@ -439,17 +442,18 @@ def repeated_queries(tm, n: int) -> list:
     return [replace(base[i % len(base)], index=i, name=f"{i:05d}-{base[i % len(base)].name}") for i in range(n)]
 
 
-def sharded_run(b: Benchmark, res: Results, cfg, processes: int, n: int, out_dir: Path) -> dict:
+def sharded_run(b: Benchmark, res: Results, cfg, processes: int, n: int, out_dir: Path, streams: bool) -> dict:
     """n throughput queries through `run_queries` by `processes` processes on one GPU (what `torchrun
     --nproc-per-node N ns-localize localize` does, each process with `throughput_process_workers`
-    workers), timed from their common start: queries/s, each process's peak allocated memory and their
-    sum, the GPU's busy fraction, and the merged results."""
+    workers, with or without a CUDA stream each), timed from their common start: queries/s, the seconds
+    before and after it, each process's peak allocated memory and their sum, the GPU's busy fraction
+    (nvidia-smi's memory: the whole GPU's), and the merged results."""
     from ulfloc_ns.localization.distributed import launch
     from ulfloc_ns.localization.run import results_of
 
     shutil.rmtree(out_dir, ignore_errors=True)
     t0 = time.perf_counter()
-    launch(processes, _shard_process, b, Path(res.get("train", "config")), cfg, n, out_dir)
+    launch(processes, _shard_process, b, Path(res.get("train", "config")), cfg, n, out_dir, streams)
     launched = time.perf_counter() - t0
     summary = json.loads((out_dir / "summary.json").read_text())
     peaks = [json.loads((out_dir / f"memory.rank{r}.json").read_text())["peak_allocated_mib"] for r in range(processes)]
@@ -463,7 +467,7 @@ def sharded_run(b: Benchmark, res: Results, cfg, processes: int, n: int, out_dir
             "peak_nvidia_smi_mib": gpu.get("peak_nvidia_smi_mib"), "gpu_busy_fraction": gpu.get("gpu_busy_fraction")}
 
 
-def _shard_process(b: Benchmark, config: Path, cfg, n: int, out_dir: Path) -> None:
+def _shard_process(b: Benchmark, config: Path, cfg, n: int, out_dir: Path, streams: bool) -> None:
     """A process of `sharded_run` (as `ns-localize localize --processes`'s): its map and localizer, a
     warm-up on every distinct query, then its shard of the throughput queries once every process is ready."""
     from dataclasses import asdict
@@ -484,7 +488,7 @@ def _shard_process(b: Benchmark, config: Path, cfg, n: int, out_dir: Path) -> No
     run = describe_run(asdict(cfg), config, tm.checkpoint, tm.step, landmarks, {"split": "test", "repeated": len(queries)})
     shard.barrier()
     with GpuMemory(device) as mem:  # rank 0's nvidia-smi samples cover the timed run of all processes
-        run_queries(loc, queries, out_dir, run, workers=b.throughput_process_workers, shard=shard)
+        run_queries(loc, queries, out_dir, run, workers=b.throughput_process_workers, shard=shard, streams=streams)
     peak = torch.cuda.max_memory_allocated(device) / 2**20 if device.startswith("cuda") else None
     write_json(out_dir / f"memory.rank{shard.rank}.json", {"peak_allocated_mib": peak})
     if shard.rank == 0:
