@@ -202,7 +202,8 @@ class Localize:
         shard = Shard.from_env()
         device = self.device or shard.device()
         tm = load_map(self.load_config, device, self.data)
-        if self.queries == "test":  # the dataset is read here only: a folder of photos needs the run folder alone
+        # the dataset is read here (and for the count above, on a GPU): a folder of photos needs the run folder alone
+        if self.queries == "test":
             queries, described = split_queries(tm.split_outputs("test")), {"split": "test"}
         landmarks = self.landmarks or _default_landmarks(self.load_config)
         pictures = self.output_dir / "pictures" if self.pictures else None
