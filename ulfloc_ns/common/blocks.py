@@ -11,24 +11,23 @@ import torch
 from torch import Tensor
 
 BLOCK = 1 << 21
-"""Elements of a similarity matrix computed at a time on a CPU (8 MB in float32): of 2^20 to 2^26, 2^21
-and 2^22 were the fastest for the dense and the coarse matching on a 2-core CPU."""
-BLOCK_CUDA = 1 << 23
-"""The same on a GPU (32 MB): each block costs a dozen or so kernel launches, so fewer, larger blocks."""
+"""Elements of a similarity matrix computed at a time (8 MB in float32). On a 2-core CPU, of 2^20 to 2^26,
+2^21 and 2^22 were the fastest for the dense and the coarse matching. On a GPU each block costs a dozen
+kernel launches, but several queries are in flight in each of several processes, each holding its
+blocks: with 2^23 there, 4 processes x 4 workers peaked at 2,233 MiB together (docs/benchmarks.md,
+session 34; #15's target is 2 GB)."""
 
 
-def block_rows(like: Tensor, row_elements: int, block: Optional[int] = None) -> int:
+def block_rows(row_elements: int, block: Optional[int] = None) -> int:
     """Rows per block when one row holds `row_elements` elements (at least one row); `block` elements
-    per block, by default BLOCK_CUDA for CUDA tensors like `like` and BLOCK otherwise."""
-    if block is None:
-        block = BLOCK_CUDA if like.is_cuda else BLOCK
-    return max(1, block // max(1, row_elements))
+    per block, BLOCK by default."""
+    return max(1, (block or BLOCK) // max(1, row_elements))
 
 
 def similarity_blocks(a: Tensor, b: Tensor, block: Optional[int] = None) -> Iterator[Tuple[slice, Tensor]]:
     """(rows, a[rows] @ b.T) for consecutive blocks of a's rows, a [N,D] and b [M,D]; each block is
     written into one reused buffer, valid until the next block is asked for."""
-    step = block_rows(a, len(b), block)
+    step = block_rows(len(b), block)
     buf = a.new_empty(min(step, len(a)), len(b))
     for s in range(0, len(a), step):
         rows = slice(s, min(s + step, len(a)))
@@ -51,7 +50,7 @@ def _knn_blocks(points: Tensor, queries: Tensor, k: int, exclude_self: bool,
     """`knn` from cdist in blocks of query rows: on a GPU, no tree to build and the blocks bound memory."""
     dist = points.new_empty(len(queries), k)
     idx = torch.empty(len(queries), k, dtype=torch.long, device=points.device)
-    step = block_rows(points, len(points), block)
+    step = block_rows(len(points), block)
     for s in range(0, len(queries), step):
         d = torch.cdist(queries[s:s + step], points)
         if exclude_self:

@@ -66,9 +66,8 @@ def dual_softmax_mnn(a: Tensor, b: Tensor, temperature: float, threshold: float,
     The confidence softmax_rows(S) * softmax_cols(S) = exp(2 S - lse_row - lse_col) is never formed: its
     argmax along a row is that of S - lse_col / 2, its maximum along a column that of S - lse_row / 2,
     and only the mutual pairs get their confidence. S is computed in blocks of rows, twice (once for the
-    log-sum-exps, once for the maxima), into two reused buffers of `common.blocks`' size: 16 MB on a CPU
-    and 64 MB on a GPU however large the grids (two whole [4800,4800] matrices at 640x480 were 184 MB),
-    and faster on a CPU.
+    log-sum-exps, once for the maxima), into two reused buffers of `common.blocks`' size, 16 MB however
+    large the grids (two whole [4800,4800] matrices at 640x480 were 184 MB), and faster on a CPU.
 
     Args:
         a: [B,N,D], b: [B,M,D] L2-normalised features.
@@ -80,7 +79,7 @@ def dual_softmax_mnn(a: Tensor, b: Tensor, temperature: float, threshold: float,
     if N == 0 or M == 0:
         empty = torch.zeros(0, dtype=torch.long, device=a.device)
         return empty, empty, empty
-    step = block_rows(a, B * M, block)
+    step = block_rows(B * M, block)
     bias, bt = a.new_full((1, 1, 1), -1.0 / temperature), b.transpose(1, 2)
     buf, tmp = a.new_empty(B, min(step, N), M), a.new_empty(B, min(step, N), M)
     stable = 2.0 / temperature >= 80.0  # exp could underflow to 0 for a whole row
