@@ -1,4 +1,6 @@
-"""Parity of our torch rasterizer with gsplat's CUDA kernels (run on a GPU machine); writes JSON.
+"""Parity of our torch rasterizer with gsplat's CUDA kernels (run on a GPU machine), and of
+`render_gaussians`' colours evaluated before rasterizing (`sh_colors`) with gsplat's own SH evaluation;
+writes JSON.
 
     python scripts/gpu_parity.py --out parity.json
 """
@@ -13,6 +15,7 @@ import gsplat
 import torch
 import tyro
 
+from ulfloc_ns.render.gaussians import sh_colors
 from ulfloc_ns.render.torch_rasterizer import rasterization as torch_rasterization
 from ulfloc_ns.synthetic import SyntheticConfig, make_cameras, make_gaussians
 
@@ -62,9 +65,24 @@ def compare(mode: str, device: str) -> dict:
     }
 
 
+def compare_sh(device: str) -> dict:
+    """gsplat's render and gradients with its SH evaluation (`sh_degree`) and with `sh_colors`' [C,N,3]."""
+    args = scene(device)
+    sh, means = args.pop("colors").requires_grad_(), args.pop("means").requires_grad_()
+    kw = dict(render_mode="RGB+ED", rasterize_mode="antialiased", packed=False)
+    out = {}
+    for name, colors, degree in (("gsplat", lambda: sh, 3), ("sh_colors", lambda: sh_colors(3, sh, means, args["viewmats"], "gsplat"), None)):
+        render, alpha, _ = gsplat.rasterization(means=means, colors=colors(), sh_degree=degree, **args, **kw)
+        out[name] = (render.detach(), *torch.autograd.grad(render.sum() + alpha.sum(), [means, sh]))
+    (a, ga_m, ga_sh), (b, gb_m, gb_sh) = out["gsplat"], out["sh_colors"]
+    rel = lambda x, y: float((x - y).abs().max() / y.abs().max())  # noqa: E731
+    return {"render_equal": bool(torch.equal(a, b)), "max_render_diff": float((a - b).abs().max()),
+            "means_grad_max_relative_diff": rel(gb_m, ga_m), "sh_grad_max_relative_diff": rel(gb_sh, ga_sh)}
+
+
 def main(out: Path = Path("parity.json")) -> None:
     res = {"gsplat": gsplat.__version__, "torch": torch.__version__, "gpu": torch.cuda.get_device_name(),
-           "results": [compare(m, "cuda") for m in ("classic", "antialiased")]}
+           "results": [compare(m, "cuda") for m in ("classic", "antialiased")], "sh_colors": compare_sh("cuda")}
     out.write_text(json.dumps(res, indent=2))
     print(json.dumps(res, indent=2))
 

@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 
 from ..common.device import to_device
-from . import Backend, rasterize
+from . import Backend, rasterize, resolve_backend
 
 PARAMS = ("means", "scales", "quats", "features_dc", "features_rest", "opacities")
 """splatfacto's raw Gaussian parameters: means [N,3], log-scales [N,3], quats [N,4] (wxyz, unnormalised),
@@ -54,15 +54,17 @@ def render_gaussians(
     Returns:
         render [C,H,W,3 or 4] (RGB, then expected z-depth), alpha [C,H,W,1], meta.
     """
+    means = params["means"]
+    backend = resolve_backend(backend, means.is_cuda)
+    viewmats, Ks = to_device(viewmats, means.device), to_device(Ks, means.device)
     colors = torch.cat([params["features_dc"][:, None, :], params["features_rest"]], dim=1)
     degree = math.isqrt(colors.shape[1]) - 1
     if degree > 0:
-        sh = degree if sh_degree is None else sh_degree
+        colors = sh_colors(degree if sh_degree is None else sh_degree, colors, means, viewmats, backend)
     else:
-        colors, sh = torch.sigmoid(colors).squeeze(1), None
-    viewmats, Ks = to_device(viewmats, params["means"].device), to_device(Ks, params["means"].device)
+        colors = torch.sigmoid(colors).squeeze(1)
     return rasterize(
-        means=params["means"],
+        means=means,
         quats=params["quats"],
         scales=torch.exp(params["scales"]),
         opacities=torch.sigmoid(params["opacities"]).squeeze(-1),
@@ -75,12 +77,28 @@ def render_gaussians(
         near_plane=0.01,
         far_plane=1e10,
         render_mode=render_mode,
-        sh_degree=sh,
+        sh_degree=None,
         sparse_grad=False,
         absgrad=absgrad,
         rasterize_mode=rasterize_mode,
         backend=backend,
     )
+
+
+def sh_colors(degree: int, coeffs: Tensor, means: Tensor, viewmats: Tensor, backend: Literal["gsplat", "torch"]) -> Tensor:
+    """RGB [C,N,3] of SH coefficients [N,K,3] (up to `degree`) seen from each of the [C,4,4] viewmats, as
+    gsplat's `rasterization` evaluates them, but with the camera centres from `linalg.inv_ex`: its
+    `torch.inverse` reads an error flag back from the GPU, a host sync in every render (each training
+    step and each localization render). Every Gaussian is evaluated, not only the visible ones, whose
+    colours alone are drawn (the others' get no gradient either way)."""
+    campos = torch.linalg.inv_ex(viewmats).inverse[:, :3, 3]
+    dirs = means[None] - campos[:, None]  # [C,N,3]
+    coeffs = coeffs.expand(len(viewmats), *coeffs.shape)
+    if backend == "gsplat":
+        from gsplat import spherical_harmonics
+    else:
+        from gsplat.cuda._torch_impl import _spherical_harmonics as spherical_harmonics
+    return torch.clamp_min(spherical_harmonics(degree, dirs, coeffs) + 0.5, 0.0)
 
 
 class GaussianMap(torch.nn.Module):

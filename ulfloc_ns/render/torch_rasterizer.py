@@ -317,7 +317,7 @@ def rasterization(
 
     Args:
         means [N,3], quats [N,4] (wxyz, any norm), scales [N,3], opacities [N]: activated parameters.
-        colors: [N,D] features (sh_degree None) or [N,K,3] SH coefficients.
+        colors: [N,D] or [C,N,D] features (sh_degree None) or [N,K,3] SH coefficients.
         viewmats: [C,4,4] OpenCV world-to-camera. Ks: [C,3,3] pixel intrinsics, pixel centres at +0.5.
         backgrounds: [C,D] added to the colour channels where the image is not opaque.
         absgrad: attach `means2d.absgrad`. Autograd gives the summed gradient, not gsplat's sum of
@@ -339,14 +339,16 @@ def rasterization(
     radii = _opacity_aware_radii(radii, means2d, conics, opac, width, height)
     visible = radii > 0 if radii.dim() == 2 else (radii > 0).all(dim=-1)  # [C,N]
 
-    campos = torch.inverse(viewmats)[:, :3, 3]
+    campos = torch.inverse(viewmats)[:, :3, 3] if sh_degree is not None else None
 
     def features(c: int, ids: Tensor) -> Tensor:
         """[len(ids), D] colours (SH evaluated, like gsplat, for the visible Gaussians only) and depths."""
         if render_mode in ("D", "ED"):
             return depths[c, ids, None]
-        f = colors[ids] if sh_degree is None else torch.clamp_min(
-            _spherical_harmonics(sh_degree, means[ids] - campos[c], colors[ids]) + 0.5, 0.0)
+        if sh_degree is None:
+            f = colors[c, ids] if colors.dim() == 3 else colors[ids]
+        else:
+            f = torch.clamp_min(_spherical_harmonics(sh_degree, means[ids] - campos[c], colors[ids]) + 0.5, 0.0)
         return torch.cat([f, depths[c, ids, None]], dim=-1) if render_mode in ("RGB+D", "RGB+ED") else f
 
     renders, alphas = [], []
