@@ -11,10 +11,12 @@ counted at the top level (an op's own sub-ops not again, torch.profiler) in part
 forward (ours on a CPU, gsplat's few fused kernels on a GPU), in training the backward pass (on a CPU
 mostly our rasterizer's), and the rest, which runs as on a GPU. Each op of the rest and each sync is
 attributed to its innermost Python call site. Copies between host and device, which wait too, are not
-counted (on a CPU they are no copies), and a CPU's `linalg_inv_ex` reads a scalar that CUDA's does not. The training warm-up should pass every training view once
+counted (on a CPU they are no copies), and a CPU's `linalg_inv_ex` reads a scalar that CUDA's does not.
+On CUDA the profile also holds the GPU's kernels and the CUDA calls: the kernel time per iteration or
+query and the CPU's time in calls that wait for the GPU (each sync, copies included, with its call
+site), so that a GPU run says what the syncs cost. The training warm-up should pass every training view once
 (a view's size is remembered after its first step); `localize` warms up on the first test query and
-counts the others with the GPU's block sizes for the matching (`common.blocks`), so that a CPU's counts
-are a GPU's.
+counts the others (the matching's blocks, `common.blocks`, are the same size on every device).
 """
 
 from __future__ import annotations
@@ -24,7 +26,9 @@ import time
 from pathlib import Path
 from typing import Dict, Optional
 
+import torch
 import tyro
+from torch.autograd import DeviceType
 from torch.autograd.profiler_util import FunctionEvent
 from torch.profiler import ProfilerActivity, profile, record_function
 
@@ -35,6 +39,7 @@ from ulfloc_ns.training import make_config, setup_trainer
 
 RASTER = "ulfloc::rasterize"
 SYNCS = ("aten::_local_scalar_dense", "aten::nonzero")
+WAITS = ("cudaStreamSynchronize", "cudaDeviceSynchronize", "cudaEventSynchronize", "cudaMemcpy")
 _SKIP = ("torch/nn", "torch/utils", "torch/_", "torch/autograd", "torch/functional")
 
 
@@ -77,6 +82,21 @@ def count(events, n: int, unit: str) -> Dict[str, object]:
     return {f"ops_per_{unit}": per(parts), "rest_by_site": per(sites), f"syncs_per_{unit}": per(syncs)}
 
 
+def gpu_times(events, n: int, unit: str) -> Dict[str, object]:
+    """On CUDA, per `unit`: the GPU's kernel time and the CPU's time in CUDA calls that wait for the GPU
+    (synchronisations, copies) by (part, call, call site), including the rasterizer's forward (gsplat's
+    kernels sync too), in ms: how much of a step the CPU spends waiting and where."""
+    kernels, waits = 0.0, collections.Counter()
+    for e in events:
+        if e.device_type == DeviceType.CUDA:
+            kernels += e.time_range.elapsed_us()
+        elif e.name.startswith(WAITS):
+            waits[f"{part(e)}: {e.name} @ {site(e)}"] += e.time_range.elapsed_us()
+    ms = lambda us: round(us / 1000 / n, 3)  # noqa: E731
+    return {f"gpu_kernel_ms_per_{unit}": ms(kernels), f"wait_ms_per_{unit}": ms(sum(waits.values())),
+            f"waits_ms_per_{unit}": {k: ms(v) for k, v in waits.most_common()}}
+
+
 def _marked_rasterizer() -> None:
     """Every render inside a profiler range named RASTER, to tell its ops from the rest."""
     inner = gaussians.rasterize
@@ -99,7 +119,7 @@ def train(data: Path, warmup_steps: int = 70, steps: int = 20, downscale: int = 
     def step(i: int):  # the profiler opens before the first profiled iteration and closes after training
         seen[0] += 1
         if seen[0] == warmup_steps + 1:
-            window["prof"] = profile(activities=[ProfilerActivity.CPU], with_stack=True)
+            window["prof"] = profile(activities=_activities(), with_stack=True)
             window["prof"].__enter__()
             window["t"] = time.perf_counter()
         return iteration(i)
@@ -110,37 +130,43 @@ def train(data: Path, warmup_steps: int = 70, steps: int = 20, downscale: int = 
     window["prof"].__exit__(None, None, None)
     report = {"data": str(data), "downscale": downscale, "device": str(trainer.pipeline.model.device),
               "warmup_steps": warmup_steps, "steps": steps, "gaussians": int(trainer.pipeline.model.num_points),
-              "ms_per_iteration_profiled": 1000 * seconds / steps, **count(window["prof"].events(), steps, "iteration")}
+              "ms_per_iteration_profiled": 1000 * seconds / steps, **_counts(window["prof"].events(), steps, "iteration")}
     _write(out, report)
 
 
 def localize(config: Path, landmarks: Optional[Path] = None, queries: int = 8, out: Path = Path("localize_ops.json")) -> None:
     """The run's test queries, one at a time (`Localizer.localize`, ns-localize's defaults); landmarks
     by default the run's landmarks.pt."""
-    import ulfloc_ns.common.blocks as blocks
     from ulfloc_ns.loading import load_map
     from ulfloc_ns.localization.localizer import Localizer
     from ulfloc_ns.localization.queries import split_queries
 
-    blocks.BLOCK = blocks.BLOCK_CUDA
     _marked_rasterizer()
     tm = load_map(config)
     loc = Localizer.from_map(tm, landmarks or config.parent / "landmarks.pt")
     test = split_queries(tm.split_outputs("test"))[: queries + 1]
     loc.localize(test[0])
-    with profile(activities=[ProfilerActivity.CPU], with_stack=True) as prof:
+    with profile(activities=_activities(), with_stack=True) as prof:
         t = time.perf_counter()
         results = [loc.localize(q) for q in test[1:]]
         seconds = time.perf_counter() - t
     report = {"config": str(config), "device": str(tm.model.device), "queries": len(results),
               "localized": sum(r.success for r in results), "ms_per_query_profiled": 1000 * seconds / len(results),
-              **count(prof.events(), len(results), "query")}
+              **_counts(prof.events(), len(results), "query")}
     _write(out, report)
+
+
+def _activities() -> list:
+    return [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if torch.cuda.is_available() else [])
+
+
+def _counts(events, n: int, unit: str) -> Dict[str, object]:
+    return {**count(events, n, unit), **(gpu_times(events, n, unit) if torch.cuda.is_available() else {})}
 
 
 def _write(out: Path, report: dict) -> None:
     write_json(out, report)
-    print({k: v for k, v in report.items() if k.startswith(("ops_per", "syncs_per", "ms_per"))})
+    print({k: v for k, v in report.items() if k.startswith(("ops_per", "syncs_per", "ms_per", "gpu_kernel", "wait"))})
 
 
 if __name__ == "__main__":
