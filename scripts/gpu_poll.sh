@@ -17,7 +17,7 @@ pgrep -f gpu_bench.sh > /dev/null || [ -f .bench/DONE ] || setsid nohup bash scr
 # budget still returns what was done.
 pack() {
   (cd .bench && find . \( -name bench.json -o -name bench.md -o -name '*.log' -o -name 'lm_bench.json' -o -name parity.json \
-    -o -name '*_ops.json' -o -name summary.json -o -name results.json -o -name poses.txt -o -name DONE \) -not -path './cache*' -print0 \
+    -o -name '*_ops.json' -o -name memory.json -o -name summary.json -o -name results.json -o -name poses.txt -o -name DONE \) -not -path './cache*' -print0 \
     | tar -czf "$OUT/bench.tgz.part" --null -T -) && mv "$OUT/bench.tgz.part" "$OUT/bench.tgz"
 }
 while [ $SECONDS -lt $end ] && [ ! -f .bench/DONE ]; do sleep 15; pack; done
