@@ -46,7 +46,8 @@ def render_gaussians(
     """Rasterizes all Gaussians (no background added).
 
     Args:
-        params: the raw parameters of `PARAMS`; their SH degree follows from features_rest.
+        params: the raw parameters of `PARAMS`, or with `coeffs` [N,K,3] in place of features_dc and
+            features_rest (`sh_coefficients`); their SH degree follows from K.
         viewmats: [C,4,4] OpenCV world-to-camera in the model's (nerfstudio) frame. Ks: [C,3,3]. Both go
             to the Gaussians' device without waiting (`common.device`; gsplat takes only CUDA tensors,
             nerfstudio's `Cameras.get_intrinsics_matrices` builds Ks on the CPU).
@@ -57,7 +58,7 @@ def render_gaussians(
     means = params["means"]
     backend = resolve_backend(backend, means.is_cuda)
     viewmats, Ks = to_device(viewmats, means.device), to_device(Ks, means.device)
-    colors = torch.cat([params["features_dc"][:, None, :], params["features_rest"]], dim=1)
+    colors = sh_coefficients(params)
     degree = math.isqrt(colors.shape[1]) - 1
     if degree > 0:
         colors = sh_colors(degree if sh_degree is None else sh_degree, colors, means, viewmats, backend)
@@ -85,6 +86,15 @@ def render_gaussians(
     )
 
 
+def sh_coefficients(params: Mapping[str, Tensor]) -> Tensor:
+    """[N,K,3]: `coeffs` where a map keeps them whole (`GaussianMap`), else features_dc [N,3] and
+    features_rest [N,K-1,3] concatenated, a copy in every render (45 MB at 233k Gaussians of degree 3, per
+    render in flight)."""
+    if "coeffs" in params:
+        return params["coeffs"]
+    return torch.cat([params["features_dc"][:, None, :], params["features_rest"]], dim=1)
+
+
 def sh_colors(degree: int, coeffs: Tensor, means: Tensor, viewmats: Tensor, backend: Literal["gsplat", "torch"]) -> Tensor:
     """RGB [C,N,3] of SH coefficients [N,K,3] (up to `degree`) seen from each of the [C,4,4] viewmats, as
     gsplat's `rasterization` evaluates them, but with the camera centres from `linalg.inv_ex`: its
@@ -103,7 +113,9 @@ def sh_colors(degree: int, coeffs: Tensor, means: Tensor, viewmats: Tensor, back
 
 class GaussianMap(torch.nn.Module):
     """The Gaussians of a trained run for rendering alone: the parts of `UlflocModel` that landmarks,
-    localization and export use (`render`, the parameters, `num_points`, `device`, `background`)."""
+    localization and export use (`render`, the parameters, `num_points`, `device`, `background`). The SH
+    coefficients are kept as one [N,K,3] tensor (features_dc and features_rest are views of it), which
+    renders use as they are."""
 
     def __init__(self, params: Dict[str, Tensor], rasterize_mode: Literal["classic", "antialiased"] = "antialiased",
                  backend: Backend = "auto", background: Optional[Tensor] = None):
@@ -113,7 +125,9 @@ class GaussianMap(torch.nn.Module):
         bad = [f"{p} {tuple(params[p].shape)}" for p in PARAMS if tuple(params[p].shape) != (n, *widths[p])]
         if bad or math.isqrt(k) ** 2 != k:
             raise ValueError(f"Gaussian parameters of inconsistent shapes ({', '.join(bad) or f'{k} SH coefficients'})")
-        self.gauss_params = torch.nn.ParameterDict({k: torch.nn.Parameter(params[k], requires_grad=False) for k in PARAMS})
+        kept = {k: params[k] for k in ("means", "scales", "quats", "opacities")}
+        kept["coeffs"] = sh_coefficients(params)
+        self.gauss_params = torch.nn.ParameterDict({k: torch.nn.Parameter(v, requires_grad=False) for k, v in kept.items()})
         self.rasterize_mode, self.backend = rasterize_mode, backend
         self.register_buffer("background_color", eval_background("random") if background is None else background)
 
@@ -131,11 +145,11 @@ class GaussianMap(torch.nn.Module):
 
     @property
     def features_dc(self) -> Tensor:
-        return self.gauss_params["features_dc"]
+        return self.gauss_params["coeffs"][:, 0]
 
     @property
     def features_rest(self) -> Tensor:
-        return self.gauss_params["features_rest"]
+        return self.gauss_params["coeffs"][:, 1:]
 
     @property
     def opacities(self) -> Tensor:
