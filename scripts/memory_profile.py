@@ -72,7 +72,7 @@ def _mib(counts: Dict[str, int], top: int = 30) -> Dict[str, float]:
 
 
 def main(config: Path, landmarks: Optional[Path] = None, workers: int = 4, queries: int = 64,
-         block_log2: Tuple[int, ...] = (21, 23), repeats: int = 2, out: Path = Path("memory.json")) -> None:
+         block_log2: Tuple[int, ...] = (21, 22, 23), repeats: int = 2, out: Path = Path("memory.json")) -> None:
     """See the module's docstring; landmarks by default the run's landmarks.pt."""
     from ulfloc_ns.loading import load_map
     from ulfloc_ns.localization.localizer import Localizer
