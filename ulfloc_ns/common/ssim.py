@@ -27,8 +27,8 @@ def _blur_adjoint(g: Tensor, win_h: Tensor, win_w: Tensor) -> Tensor:
 
 
 class _SSIM(torch.autograd.Function):
-    """Mean SSIM of X, Y [N,C,H,W] with the window win_h [4C,1,k,1] x win_w [4C,1,1,k], its gradient written out (`scale`
-    [1,4C,1,1]: the factors 2, 2, -1, 2 of the four maps' derivatives below, per channel).
+    """Mean SSIM of X, Y [N,C,H,W] with the window win_h [4C,1,k,1] x win_w [4C,1,1,k], its gradient
+    written out (`scale` [1,4C,1,1]: the factors 2, 2, -1, 2 of the four maps' derivatives below).
 
     With mu_x, mu_y, s, c the blurred X, Y, X^2 + Y^2, XY and p = mu_x mu_y, q = mu_x^2 + mu_y^2:
     SSIM = A B / (E D), A = 2p + C1, B = 2(c - p) + C2, E = q + C1, D = s - q + C2. Its derivatives:
