@@ -10,8 +10,9 @@ each distinct photo:
 1. for each block size of `common.blocks` (log2 of the elements, alternated `repeats` times): queries
    per second, peak allocated memory above what the map and the localizer hold, and the poses'
    largest difference from the first run's;
-2. one more run at the default block size with the CUDA caching allocator's history recorded (Python
-   stacks), replayed to the moment of the most allocated memory: the blocks live then, summed by the
+2. one more run of `record_queries` at the default block size with the CUDA caching allocator's history
+   recorded (Python stacks; a query allocates thousands of blocks), replayed to the moment of the most
+   allocated memory: the blocks live then, summed by the
    innermost frame of this package that allocated them, and by their innermost frame of any file.
 """
 
@@ -72,7 +73,8 @@ def _mib(counts: Dict[str, int], top: int = 30) -> Dict[str, float]:
 
 
 def main(config: Path, landmarks: Optional[Path] = None, workers: int = 4, queries: int = 64,
-         block_log2: Tuple[int, ...] = (21, 22, 23), repeats: int = 2, out: Path = Path("memory.json")) -> None:
+         block_log2: Tuple[int, ...] = (21, 22, 23), repeats: int = 2, record_queries: int = 16,
+         out: Path = Path("memory.json")) -> None:
     """See the module's docstring; landmarks by default the run's landmarks.pt."""
     from ulfloc_ns.loading import load_map
     from ulfloc_ns.localization.localizer import Localizer
@@ -90,15 +92,15 @@ def main(config: Path, landmarks: Optional[Path] = None, workers: int = 4, queri
         loc.localize(q)
     default = blocks.BLOCK
 
-    def run() -> Tuple[dict, list]:
+    def run(queries: list) -> Tuple[dict, list]:
         torch.cuda.synchronize()
         held = torch.cuda.memory_allocated()
         torch.cuda.reset_peak_memory_stats()
         t = time.perf_counter()
-        results = list(localized(loc, test, workers))
+        results = list(localized(loc, queries, workers))
         torch.cuda.synchronize()
         seconds = time.perf_counter() - t
-        return {"queries_per_second": len(test) / seconds, "held_mib": held / MIB,
+        return {"queries": len(queries), "queries_per_second": len(queries) / seconds, "held_mib": held / MIB,
                 "peak_above_held_mib": (torch.cuda.max_memory_allocated() - held) / MIB,
                 "localized": sum(r.success for r in results)}, [r.pose_w2c for r in results]
 
@@ -106,14 +108,14 @@ def main(config: Path, landmarks: Optional[Path] = None, workers: int = 4, queri
     for _ in range(repeats):
         for log2 in block_log2:
             blocks.BLOCK = 1 << log2
-            stats, poses = run()
+            stats, poses = run(test)
             first = first if first is not None else poses
             diff = [float(np.abs(p - q).max()) for p, q in zip(poses, first) if p is not None and q is not None]
             sweep.append({"block_log2": log2, **stats, "max_pose_difference": max(diff, default=0.0)})
             print(sweep[-1])
     blocks.BLOCK = default
     torch.cuda.memory._record_memory_history(enabled="all", context="alloc", stacks="python", max_entries=2_000_000)
-    recorded, _ = run()
+    recorded, _ = run(test[:record_queries])
     snapshot = torch.cuda.memory._snapshot()
     torch.cuda.memory._record_memory_history(enabled=None)
     trace = snapshot["device_traces"][torch.cuda.current_device()]
