@@ -8,9 +8,9 @@
 #    pipelined loop's queries/s on that map (0/1/3 render-and-match rounds with the other defaults, and the
 #    paper's pipeline, each x 1/4/16 workers, with and without a CUDA stream per worker; peak memory, GPU
 #    busy fraction) and stock splatfacto's training speed beside ulfloc's and ulfloc's in splatfacto's
-#    classic rasterize mode (3,000 iterations each, then 300 of each under cProfile), a fox map in the classic
-#    mode localized with the defaults, and the ops, host syncs and their waits of 50 ulfloc iterations and
-#    of 8 fox queries (scripts/op_counts.py);
+#    classic rasterize mode (3,000 iterations each, then 300 of each under cProfile), the ops, host syncs
+#    and their waits of 50 ulfloc iterations and of 8 fox queries (scripts/op_counts.py), and a fox map in
+#    the classic mode localized with the defaults;
 # 2. `ns-localize demo` on the GPU (3,000 steps); 3. on fox and on the real 7-Scenes redkitchen subset
 #    (.data/redkitchen, from scripts/slim_7scenes.py): the method, the same without the reference-view
 #    refinement, the fast path (only that stage after the coarse pose) and the paper's pipeline, then the

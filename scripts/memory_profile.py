@@ -12,8 +12,8 @@ each distinct photo:
    largest difference from the first run's;
 2. one more run of `record_queries` at the default block size with the CUDA caching allocator's history
    recorded (Python stacks; a query allocates thousands of blocks), replayed to the moment of the most
-   allocated memory: the blocks live then, summed by the
-   innermost frame of this package that allocated them, and by their innermost frame of any file.
+   allocated memory: the blocks live then, summed by the innermost frame of this package that allocated
+   them, and by their innermost frame of any file.
 """
 
 from __future__ import annotations
