@@ -49,5 +49,5 @@ def test_colours_before_rasterizing_equal_the_rasterizers_own(sh_degree):
     ref_grads = torch.autograd.grad(ref.sum() + ref_alpha.sum(), list(params.values()))
     assert ours.shape == (2, 46, 66, 4) and ref[..., :3].std() > 0.05
     assert torch.equal(ours, ref) and torch.equal(alpha, ref_alpha)
-    for name, a, b in zip(params, grads, ref_grads):  # the means' sum their cameras' terms in another order
+    for name, a, b in zip(params, grads, ref_grads):  # the means' gradients add the cameras' terms in another order
         assert torch.allclose(a, b, rtol=1e-6, atol=1e-6 * b.abs().max()), name
