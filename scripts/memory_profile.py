@@ -8,8 +8,8 @@ among 4 processes of 4 workers (session 34, H200: 2,233 MiB together). In one pr
 workers (ns-localize's defaults otherwise), on the test split repeated to `queries`, after a warm-up on
 each distinct photo:
 1. for each block size of `common.blocks` (log2 of the elements, alternated `repeats` times): queries
-   per second, peak allocated memory above what the map and the localizer hold, and the poses'
-   largest difference from the first run's;
+   per second, peak allocated memory (also above what the map and the localizer hold), the GPU's busy
+   fraction, and the poses' largest difference from the first run's;
 2. one more run of `record_queries` at the default block size with the CUDA caching allocator's history
    recorded (Python stacks; a query allocates thousands of blocks), replayed to the moment of the most
    allocated memory: the blocks live then, summed by the innermost frame of this package that allocated
@@ -81,7 +81,7 @@ def main(config: Path, landmarks: Optional[Path] = None, workers: int = 4, queri
     from ulfloc_ns.localization.queries import split_queries
     from ulfloc_ns.localization.run import localized
 
-    from benchmark import repeated_queries
+    from benchmark import GpuMemory, repeated_queries
 
     if not torch.cuda.is_available():
         raise SystemExit("memory_profile.py measures the CUDA allocator: run it on a GPU")
@@ -93,15 +93,13 @@ def main(config: Path, landmarks: Optional[Path] = None, workers: int = 4, queri
     default = blocks.BLOCK
 
     def run(queries: list) -> Tuple[dict, list]:
-        torch.cuda.synchronize()
-        held = torch.cuda.memory_allocated()
-        torch.cuda.reset_peak_memory_stats()
-        t = time.perf_counter()
-        results = list(localized(loc, queries, workers))
-        torch.cuda.synchronize()
-        seconds = time.perf_counter() - t
-        return {"queries": len(queries), "queries_per_second": len(queries) / seconds, "held_mib": held / MIB,
-                "peak_above_held_mib": (torch.cuda.max_memory_allocated() - held) / MIB,
+        with GpuMemory("cuda") as mem:
+            t = time.perf_counter()
+            results = list(localized(loc, queries, workers))
+        seconds = time.perf_counter() - t  # GpuMemory's exit waited for the GPU
+        m = mem.report()
+        return {"queries": len(queries), "queries_per_second": len(queries) / seconds, **m,
+                "peak_above_start_mib": m["peak_allocated_mib"] - m["allocated_at_start_mib"],
                 "localized": sum(r.success for r in results)}, [r.pose_w2c for r in results]
 
     sweep, first = [], None
