@@ -30,7 +30,7 @@ def match_landmarks(desc_q: Tensor, desc_l: Tensor, threshold: float = 0.0, mutu
     best_sim, best = desc_q.new_empty(N), torch.empty(N, dtype=torch.long, device=desc_q.device)
     cols = ColumnArgmax(desc_q, L) if mutual else None
     for rows, sim in similarity_blocks(desc_q, desc_l, block):
-        best_sim[rows], best[rows] = sim.max(dim=1)
+        torch.max(sim, dim=1, out=(best_sim[rows], best[rows]))  # into the rows: no copies after
         if cols is not None:
             cols.update(rows, sim)
     keep = best_sim > threshold

@@ -87,30 +87,32 @@ def dual_softmax_mnn(a: Tensor, b: Tensor, temperature: float, threshold: float,
     def sim(s: int) -> Tensor:  # rows s:s+step of (S - 1) / T <= 0 for unit vectors
         return torch.baddbmm(bias, a[:, s:s + step], bt, alpha=1.0 / temperature, out=buf[:, : min(step, N - s)])
 
+    # Each block's results go straight into their rows (`out=`): a block costs a dozen or so ops, no copies.
     lse_row = a.new_empty(B, N)
     lse_col = a.new_full((B, M), float("-inf") if stable else 0.0)
     for s in range(0, N, step):
         x = sim(s)
         if stable:
-            lse_row[:, s:s + step] = torch.logsumexp(x, 2)
+            torch.logsumexp(x, 2, out=lse_row[:, s:s + step])
             lse_col = torch.logaddexp(lse_col, torch.logsumexp(x, 1))
         else:
             e = torch.exp(x, out=tmp[:, : x.shape[1]])
-            lse_row[:, s:s + step] = e.sum(2).log_()
+            torch.sum(e, 2, out=lse_row[:, s:s + step])
             lse_col += e.sum(1)
     if not stable:
+        lse_row.log_()
         lse_col.log_()
+    half_row, half_col = 0.5 * lse_row, 0.5 * lse_col[:, None, :]
     best_col, s_best = a.new_empty(B, N, dtype=torch.long), a.new_empty(B, N)
     col_max = a.new_full((B, M), float("-inf"))
     for s in range(0, N, step):
         x = sim(s)
-        t = tmp[:, : x.shape[1]]
-        best = torch.sub(x, 0.5 * lse_col[:, None, :], out=t).argmax(2)
-        best_col[:, s:s + step] = best
-        s_best[:, s:s + step] = torch.gather(x, 2, best[..., None])[..., 0]
-        torch.maximum(col_max, torch.sub(x, 0.5 * lse_row[:, s:s + step, None], out=t).amax(1), out=col_max)
+        t, best = tmp[:, : x.shape[1]], best_col[:, s:s + step]
+        torch.argmax(torch.sub(x, half_col, out=t), 2, out=best)
+        torch.gather(x, 2, best[..., None], out=s_best[:, s:s + step, None])
+        torch.maximum(col_max, torch.sub(x, half_row[:, s:s + step, None], out=t).amax(1), out=col_max)
     # A row's value at its best column, S - lse_row / 2, is the same rounding of the same operands as in the block.
-    mutual = s_best - 0.5 * lse_row == torch.gather(col_max, 1, best_col)
+    mutual = s_best - half_row == torch.gather(col_max, 1, best_col)
     rows = torch.arange(N, device=a.device).expand_as(best_col)
     first = torch.full_like(lse_col, N, dtype=torch.long).scatter_reduce_(
         1, best_col, torch.where(mutual, rows, N), "amin")

@@ -103,7 +103,7 @@ def ratio_matches(a: torch.Tensor, b: torch.Tensor, ratio: float) -> Tuple[np.nd
     top_sim, top = a.new_empty(len(a), 2), torch.empty(len(a), 2, dtype=torch.long, device=a.device)
     cols = ColumnArgmax(a, len(b))
     for rows, sim in similarity_blocks(a, b):
-        top_sim[rows], top[rows] = sim.topk(2, dim=1)
+        torch.topk(sim, 2, dim=1, out=(top_sim[rows], top[rows]))  # into the rows: no copies after
         cols.update(rows, sim)
     dist = torch.sqrt((2 - 2 * top_sim).clamp(min=0))
     keep = (dist[:, 0] < ratio * dist[:, 1]) & (cols.arg[top[:, 0]] == torch.arange(len(a), device=a.device))
