@@ -6,7 +6,8 @@ from an entry point is a circular import). The optimiser values are splatfacto's
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Type
 
 from nerfstudio.configs.base_config import ViewerConfig
 from nerfstudio.engine.optimizers import AdamOptimizerConfig
@@ -20,12 +21,16 @@ from .datamanager import UlflocDatamanagerConfig
 from .dataparsers.base import UlflocDataParserConfig
 from .dataparsers.posed_colmap import PosedColmapDataParserConfig
 from .model import UlflocModelConfig
+from .trainer import UlflocTrainer
 
 
 @dataclass
 class UlflocTrainerConfig(TrainerConfig):
-    """nerfstudio's trainer config; refuses other projects' dataparsers when `ns-train` builds it: they
-    name no images and keep no dataset frame, so no pose could be localized or scored in the map."""
+    """nerfstudio's trainer config for `UlflocTrainer`; refuses other projects' dataparsers when `ns-train`
+    builds it: they name no images and keep no dataset frame, so no pose could be localized or scored in
+    the map."""
+
+    _target: Type = field(default_factory=lambda: UlflocTrainer)
 
     def __post_init__(self) -> None:
         parser = self.pipeline.datamanager.dataparser
