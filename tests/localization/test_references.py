@@ -1,13 +1,15 @@
 """The last refinement stage: points triangulated in training views, PnP on them, its convergence
 rule, and the pixel convention of its SIFT keypoints."""
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
+import torch
 
 from ulfloc_ns.common.geometry import pose_error
-from ulfloc_ns.localization.references import ReferenceConfig, ViewMatches, ratio_matches, sift, solve, triangulate
+from ulfloc_ns.localization.references import (ReferenceConfig, References, ViewMatches, ratio_matches, sift, solve,
+                                               triangulate)
 
 K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
 W, H = 320, 240
@@ -149,3 +151,26 @@ def test_the_query_focal_length_is_refitted_on_the_points():
         assert abs(stats["focal_ratio"] * scale - 1.0) < 0.01, (scale, stats["focal_ratio"])
         assert stats["focal_gain"] > 1.5, stats["focal_gain"]
         assert abs(stats["focal_ratio"] - 1.0) > 20 * stats["focal_sigma"], stats
+
+
+@dataclass
+class _View:
+    gt_w2c: np.ndarray
+    image: np.ndarray
+
+    def load(self):
+        return self.image, K
+
+
+def test_the_views_cache_holds_no_gpu_memory(monkeypatch):
+    """With a GPU for matching, cached training-view descriptors stay in (pinned) host memory: each query
+    copies its views' over, and 4 processes of 64 cached views no longer hold 256 MiB of GPU memory."""
+    pinned = []
+    monkeypatch.setattr(torch.Tensor, "pin_memory", lambda t: pinned.append(t) or t)  # no CUDA here
+    image = np.random.default_rng(0).integers(0, 255, (H, W, 3), dtype=np.uint8)
+    refs = References([_View(camera([x, 0, 0]), image) for x in (0.0, 0.5, 1.0)], ReferenceConfig(cache_views=2), "cuda")
+    first = refs.features(0)
+    assert first[1].device.type == "cpu" and first[1] is pinned[0] and len(first[1]) > 100
+    assert refs.features(0) is first and len(pinned) == 1  # from the cache
+    refs.features(1), refs.features(2)
+    assert list(refs._cache) == [1, 2]  # the least recently used went

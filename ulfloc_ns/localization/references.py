@@ -62,7 +62,8 @@ class ReferenceConfig:
     holdout: int = 5
     """Every `holdout`-th triangulated point only judges the first PnP (the convergence rule)."""
     cache_views: int = 64
-    """Training views whose features are kept in memory (least recently used go first)."""
+    """Training views whose features are kept, in host memory (least recently used go first; 1 MiB of
+    descriptors each at 4,096 keypoints)."""
     focal_tolerance: float = 0.015
     """The query's focal length is refitted with the pose on the triangulated points (they come from the
     training images alone); a fit more than this fraction away from the given one, and more than
@@ -162,32 +163,22 @@ class References:
         return [int(i) for i in np.argsort(d / max(np.median(d), 1e-12) + angle / 30)[:n]]
 
     def features(self, i: int) -> Optional[Tuple[np.ndarray, torch.Tensor, np.ndarray]]:
-        """View i's keypoints [N,2], descriptors [N,128] and pinhole K [3,3]; None if its image is unreadable."""
+        """View i's keypoints [N,2], descriptors [N,128] (in host memory, pinned for a GPU: `match` copies
+        them over without waiting) and pinhole K [3,3]; None if its image is unreadable."""
         with self._lock:
             if i in self._cache:
                 self._cache.move_to_end(i)
-                return self._used_here(self._cache[i])
+                return self._cache[i]
         try:
             image, K = self.views[i].load()
             xy, desc = sift(image, self.cfg.long_edge, self.cfg.features)
-            feats = (xy, to_device(desc, self.device), K)
-            if feats[1].is_cuda:  # the copy is queued on this thread's stream; other workers' streams read the cache
-                torch.cuda.current_stream(feats[1].device).synchronize()
+            feats = (xy, desc.pin_memory() if self.device.type == "cuda" else desc, K)
         except UserError:
             feats = None
         with self._lock:
             self._cache[i] = feats
             while len(self._cache) > self.cfg.cache_views:
                 self._cache.popitem(last=False)
-        return feats
-
-    @staticmethod
-    def _used_here(feats: Optional[Tuple[np.ndarray, torch.Tensor, np.ndarray]]):
-        """A cached view's features, its descriptors marked as used by the calling thread's CUDA stream: a
-        descriptor tensor cached by one worker's stream and evicted while another's kernels still read it
-        is then not handed out again before those kernels finish."""
-        if feats is not None and feats[1].is_cuda:
-            feats[1].record_stream(torch.cuda.current_stream(feats[1].device))
         return feats
 
     def query_features(self, image: np.ndarray) -> Tuple[np.ndarray, torch.Tensor]:
@@ -205,7 +196,7 @@ class References:
             if feats is None:
                 continue
             xt, dt, Kt = feats
-            iq, it = ratio_matches(dq, dt, self.cfg.ratio)
+            iq, it = ratio_matches(dq, to_device(dt, self.device), self.cfg.ratio)
             xq.append(xq_all[iq])
             xr.append(xt[it])
             ref.append(np.full(len(iq), len(names)))
