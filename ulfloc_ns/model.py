@@ -37,6 +37,7 @@ from torch import Tensor
 from .render import Backend
 from .render.gaussians import eval_background, render_gaussians
 from .common.blocks import knn
+from .common.device import small_tensor
 from .common.errors import UserError
 from .common.geometry import opengl_c2w_to_viewmat, scale_intrinsics
 from .common.ssim import FusedSSIM
@@ -65,28 +66,40 @@ class _NoLPIPS(torch.nn.Module):
         return torch.tensor(float("nan"))
 
 
+@dataclass
 class DenseStatsStrategy(DefaultStrategy):
     """gsplat's DefaultStrategy with its running statistics (image-plane gradient norms, visibility
     counts, screen radii) accumulated densely over all Gaussians: the same values, without the boolean
     indexing of every visible Gaussian (three device-to-host syncs on every training step until
-    `refine_stop_iter`)."""
+    `refine_stop_iter`), and the gradients' scaling to pixels one product with a remembered [2] tensor
+    (gsplat: a copy and two in-place products of slices)."""
+
+    _pixel_scales: Dict[tuple, Tensor] = field(default_factory=dict, init=False, repr=False)
 
     def _update_state(self, params: Dict[str, Tensor], state: Dict[str, Any], info: Dict[str, Any],
                       packed: bool = False) -> None:
         if packed:
             return super()._update_state(params, state, info, packed)
-        grads = getattr(info[self.key_for_gradient], "absgrad" if self.absgrad else "grad").clone()  # [C,N,2]
-        grads[..., 0] *= info["width"] / 2.0 * info["n_cameras"]
-        grads[..., 1] *= info["height"] / 2.0 * info["n_cameras"]
+        grads = getattr(info[self.key_for_gradient], "absgrad" if self.absgrad else "grad")  # [C,N,2]
         for key in ("grad2d", "count", "radii")[: 3 if self.refine_scale2d_stop_iter > 0 else 2]:
             if state[key] is None:
                 state[key] = torch.zeros(len(params["means"]), device=grads.device)
         sel = (info["radii"] > 0.0).all(dim=-1)  # [C,N]
-        state["grad2d"] += torch.where(sel, grads.norm(dim=-1), 0.0).sum(0)
+        norms = torch.linalg.vector_norm(grads * self._pixel_scale(info, grads.device), dim=-1)  # [C,N]
+        state["grad2d"] += torch.where(sel, norms, 0.0).sum(0)
         state["count"] += sel.sum(0)
         if self.refine_scale2d_stop_iter > 0:  # the largest over the cameras (gsplat: the last one written)
             radii = torch.where(sel, info["radii"].max(dim=-1).values, 0).amax(0)
             torch.maximum(state["radii"], radii / float(max(info["width"], info["height"])), out=state["radii"])
+
+    def _pixel_scale(self, info: Dict[str, Any], device: torch.device) -> Tensor:
+        """[2]: gsplat's factors from normalised image-plane gradients to pixels, W/2 and H/2 times the
+        cameras (float32, as its in-place products round them), made once per image size."""
+        key = (info["width"], info["height"], info["n_cameras"], device)
+        if key not in self._pixel_scales:
+            C = info["n_cameras"]
+            self._pixel_scales[key] = small_tensor([info["width"] / 2.0 * C, info["height"] / 2.0 * C], torch.empty(0, device=device))
+        return self._pixel_scales[key]
 
 
 class UlflocModel(SplatfactoModel):
@@ -244,11 +257,13 @@ class UlflocModel(SplatfactoModel):
 
     def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
         """In training (logged every few steps, computed every step) PSNR directly, not through
-        torchmetrics' stateful metric (some 40 ops a step); evaluation as splatfacto's."""
+        torchmetrics' stateful metric (some 40 ops a step), and outside autograd; evaluation as splatfacto's."""
         if not self.training or self.config.color_corrected_metrics:
             return super().get_metrics_dict(outputs, batch)
         gt = self._gt_rgb(batch["image"], outputs["background"])
-        metrics = {"psnr": -10 * torch.log10(torch.mean((outputs["rgb"] - gt) ** 2)), "gaussian_count": self.num_points}
+        with torch.no_grad():
+            psnr = -10 * torch.log10(torch.nn.functional.mse_loss(outputs["rgb"], gt))
+        metrics = {"psnr": psnr, "gaussian_count": self.num_points}
         self.camera_optimizer.get_metrics_dict(metrics)
         return metrics
 
