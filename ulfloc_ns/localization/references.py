@@ -62,7 +62,7 @@ class ReferenceConfig:
     holdout: int = 5
     """Every `holdout`-th triangulated point only judges the first PnP (the convergence rule)."""
     cache_views: int = 64
-    """Training views whose features are kept, in host memory (least recently used go first; 1 MiB of
+    """Training views whose features are kept, in host memory (least recently used go first; 2 MiB of
     descriptors each at 4,096 keypoints)."""
     focal_tolerance: float = 0.015
     """The query's focal length is refitted with the pose on the triangulated points (they come from the
@@ -79,28 +79,28 @@ class ReferenceConfig:
 
 
 def sift(image: np.ndarray, long_edge: int, n: int) -> Tuple[np.ndarray, torch.Tensor]:
-    """SIFT keypoints [N,2] (pixels of `image`, centres at +0.5) and RootSIFT descriptors [N,128] (float16)
-    of an [H,W,3] uint8 RGB image resized to `long_edge`."""
+    """SIFT keypoints [N,2] (pixels of `image`, centres at +0.5) and RootSIFT descriptors [N,128] of an
+    [H,W,3] uint8 RGB image resized to `long_edge`; the descriptors float32 rounded to float16, the
+    precision the stage was measured with (they were cached as float16 on the GPU)."""
     H, W = image.shape[:2]
     s = long_edge / max(W, H)
     size = (max(1, round(W * s)), max(1, round(H * s)))
     small = cv2.resize(image, size, interpolation=cv2.INTER_CUBIC if s > 1 else cv2.INTER_AREA)
     kps, desc = cv2.SIFT_create(nfeatures=n).detectAndCompute(cv2.cvtColor(small, cv2.COLOR_RGB2GRAY), None)
     if desc is None:
-        return np.zeros((0, 2)), torch.zeros((0, 128), dtype=torch.float16)
+        return np.zeros((0, 2)), torch.zeros((0, 128))
     # OpenCV's centres at 0; KeyPoint_convert reads the points in C (a Python loop held the GIL 0.7 ms for 1,900)
     xy = (cv2.KeyPoint_convert(kps).astype(np.float64) + 0.5) * np.array([W / size[0], H / size[1]])
     root = np.sqrt(desc / np.maximum(desc.sum(1, keepdims=True), 1e-12))
-    return xy, torch.from_numpy(root).half()
+    return xy, torch.from_numpy(root).half().float()
 
 
 def ratio_matches(a: torch.Tensor, b: torch.Tensor, ratio: float) -> Tuple[np.ndarray, np.ndarray]:
-    """Mutual nearest neighbours of unit descriptors a [N,D], b [M,D] that pass Lowe's ratio test (the
-    similarities in blocks of rows), read back in one copy (on a GPU each boolean indexing and copy would
-    wait for the device)."""
+    """Mutual nearest neighbours of float32 unit descriptors a [N,D], b [M,D] that pass Lowe's ratio test
+    (the similarities in blocks of rows), read back in one copy (on a GPU each boolean indexing and copy
+    would wait for the device)."""
     if len(a) < 2 or len(b) < 2:
         return np.zeros(0, int), np.zeros(0, int)
-    a, b = a.float(), b.float()
     top_sim, top = a.new_empty(len(a), 2), torch.empty(len(a), 2, dtype=torch.long, device=a.device)
     cols = ColumnArgmax(a, len(b))
     for rows, sim in similarity_blocks(a, b):
