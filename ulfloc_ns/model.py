@@ -98,7 +98,8 @@ class DenseStatsStrategy(DefaultStrategy):
         key = (info["width"], info["height"], info["n_cameras"], device)
         if key not in self._pixel_scales:
             C = info["n_cameras"]
-            self._pixel_scales[key] = small_tensor([info["width"] / 2.0 * C, info["height"] / 2.0 * C], torch.empty(0, device=device))
+            factors = [info["width"] / 2.0 * C, info["height"] / 2.0 * C]
+            self._pixel_scales[key] = small_tensor(factors, torch.empty(0, device=device))
         return self._pixel_scales[key]
 
 

@@ -2,10 +2,11 @@
 
 At every step nerfstudio's loop stores the iteration time and the rays per second (running means over
 the last `max_buffer_size` steps), the ETA and each scheduled learning rate, and writes its store out:
-`--vis tensorboard` serialised five protobuf records a step on the training thread (pure-Python
-protobuf: nerfstudio pins protobuf <= 3.20.3), and wandb and comet send them. Those scalars now reach the
-event writers at nerfstudio's logging steps (every `steps_per_log`), where the losses are written.
-The console table and the viewer read nerfstudio's running means, not the writers, and are unchanged.
+`--vis tensorboard` serialised four protobuf records a step on the training thread (pure-Python
+protobuf: nerfstudio pins protobuf <= 3.20.3), and wandb and comet send them. Those scalars now reach
+the event writers at nerfstudio's logging steps (every `steps_per_log`), where the losses are written:
+4.6 records a step -> 1.0 (docs/benchmarks.md, session 36). The console table and the viewer read
+nerfstudio's running means, not the writers, and are unchanged.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ _PER_STEP = frozenset(e.value for e in (writer.EventName.ITER_TRAIN_TIME, writer
                                         writer.EventName.ETA))
 
 
-def per_step_scalar(name: str) -> bool:
+def _per_step(name: str) -> bool:
     """A scalar nerfstudio's loop stores at every step (`Optimizers.scheduler_step_all`: learning_rate/*)."""
     return name in _PER_STEP or name.startswith("learning_rate/")
 
@@ -33,7 +34,7 @@ def scalars_at_log_steps(event_writer: writer.Writer, steps_per_log: int) -> Non
         return
 
     def write_scalar(name: str, scalar, step: int) -> None:
-        if step % steps_per_log == 0 or not per_step_scalar(name):
+        if step % steps_per_log == 0 or not _per_step(name):
             inner(name, scalar, step)
 
     write_scalar.at_log_steps = True  # type: ignore[attr-defined]

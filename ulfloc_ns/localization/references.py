@@ -81,7 +81,7 @@ class ReferenceConfig:
 def sift(image: np.ndarray, long_edge: int, n: int) -> Tuple[np.ndarray, torch.Tensor]:
     """SIFT keypoints [N,2] (pixels of `image`, centres at +0.5) and RootSIFT descriptors [N,128] of an
     [H,W,3] uint8 RGB image resized to `long_edge`; the descriptors float32 rounded to float16, the
-    precision the stage was measured with (they were cached as float16 on the GPU)."""
+    precision the stage was measured with."""
     H, W = image.shape[:2]
     s = long_edge / max(W, H)
     size = (max(1, round(W * s)), max(1, round(H * s)))
