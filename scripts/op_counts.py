@@ -62,36 +62,47 @@ def part(e: FunctionEvent) -> str:
 
 
 def count(events, n: int, unit: str) -> Dict[str, object]:
-    """Counts per `unit` (n of them) of top-level aten ops by part, the rest's by call site, and syncs
-    outside the rasterizer's forward by (part, top-level op, call site)."""
-    parts, sites, syncs = collections.Counter(), collections.Counter(), collections.Counter()
+    """Counts per `unit` (n of them) of top-level aten ops by part, the rest's by call site and by op, and
+    syncs outside the rasterizer's forward by (part, top-level op, call site). The ops by name stay
+    readable where the profiler records no Python frames (session 34's H200, Python 3.12: every site "?")."""
+    parts, sites, ops, syncs = collections.Counter(), collections.Counter(), collections.Counter(), collections.Counter()
     for e in events:
         if not e.name.startswith("aten::"):
             continue
-        top = e
-        while top.cpu_parent is not None and top.cpu_parent.name.startswith("aten::"):
-            top = top.cpu_parent
+        top = _top_op(e)
         where = part(top)
         if e is top:
             parts[where] += 1
             if where == "rest":
                 sites[site(e)] += 1
+                ops[e.name] += 1
         if e.name in SYNCS and where != "raster_forward":
             syncs[f"{where}: {top.name} @ {site(top)}"] += 1
     per = lambda c: {k: round(v / n, 2) for k, v in c.most_common()}  # noqa: E731
-    return {f"ops_per_{unit}": per(parts), "rest_by_site": per(sites), f"syncs_per_{unit}": per(syncs)}
+    return {f"ops_per_{unit}": per(parts), "rest_by_site": per(sites), "rest_by_op": per(ops),
+            f"syncs_per_{unit}": per(syncs)}
+
+
+def _top_op(e: FunctionEvent) -> FunctionEvent:
+    """The outermost aten op around e (e itself when it is one and not called by another)."""
+    top = e
+    while top.cpu_parent is not None and top.cpu_parent.name.startswith("aten::"):
+        top = top.cpu_parent
+    return top
 
 
 def gpu_times(events, n: int, unit: str) -> Dict[str, object]:
     """On CUDA, per `unit`: the GPU's kernel time and the CPU's time in CUDA calls that wait for the GPU
-    (synchronisations, copies) by (part, call, call site), including the rasterizer's forward (gsplat's
-    kernels sync too), in ms: how much of a step the CPU spends waiting and where."""
+    (synchronisations, copies) by (part, call, the top-level aten op it is in, call site), including the
+    rasterizer's forward (gsplat's kernels sync too), in ms: how much of a step the CPU spends waiting and
+    where."""
     kernels, waits = 0.0, collections.Counter()
     for e in events:
         if e.device_type == DeviceType.CUDA:
             kernels += e.time_range.elapsed_us()
         elif e.name.startswith(WAITS):
-            waits[f"{part(e)}: {e.name} @ {site(e)}"] += e.time_range.elapsed_us()
+            op = e.cpu_parent if e.cpu_parent is not None and e.cpu_parent.name.startswith("aten::") else None
+            waits[f"{part(e)}: {e.name}{f' in {_top_op(op).name}' if op else ''} @ {site(e)}"] += e.time_range.elapsed_us()
     ms = lambda us: round(us / 1000 / n, 3)  # noqa: E731
     return {f"gpu_kernel_ms_per_{unit}": ms(kernels), f"wait_ms_per_{unit}": ms(sum(waits.values())),
             f"waits_ms_per_{unit}": {k: ms(v) for k, v in waits.most_common()}}
