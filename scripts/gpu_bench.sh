@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The GPU benchmark session of docs/benchmarks.md as one detached job, so that it outlives one device
 # call (each call then only waits and copies the results out: scripts/gpu_poll.sh does both).
-# 0. scripts/gpu_parity.py (our torch rasterizer against gsplat's kernels, seconds);
+# 0. scripts/gpu_parity.py (our torch rasterizer against gsplat's kernels, seconds), then the ops, syncs
+#    and waits of 50 ulfloc training iterations on fox x2 (scripts/op_counts.py, at most about 3 minutes);
 # 1. #15's targets, first because a call may be the last the device budget allows: scripts/benchmark.py
 #    trains fox (x2: .data/fox2) for 30k iterations (the target: <= 5 minutes) and localizes with the method
 #    (ns-localize defaults), breaks one localizing process's peak GPU memory down (scripts/memory_profile.py), then measures the
@@ -9,8 +10,8 @@
 #    paper's pipeline, each x 1/4/16 workers, with and without a CUDA stream per worker; peak memory, GPU
 #    busy fraction) and stock splatfacto's training speed beside ulfloc's and ulfloc's in splatfacto's
 #    classic rasterize mode (3,000 iterations each, then 300 of each under cProfile), the ops, host syncs
-#    and their waits of 50 ulfloc iterations and of 8 fox queries (scripts/op_counts.py), and a fox map in
-#    the classic mode localized with the defaults;
+#    and their waits of 8 fox queries (scripts/op_counts.py), and a fox map in the classic mode localized
+#    with the defaults;
 # 2. `ns-localize demo` on the GPU (3,000 steps); 3. on fox and on the real 7-Scenes redkitchen subset
 #    (.data/redkitchen, from scripts/slim_7scenes.py): the method, the same without the reference-view
 #    refinement, the fast path (only that stage after the coarse pose) and the paper's pipeline, then the
@@ -43,6 +44,11 @@ if [ "${BENCH:-full}" = quick ]; then  # a device budget of minutes: #15's pipel
 fi
 [ -f .bench/parity.json ] || python3 scripts/gpu_parity.py --out .bench/parity.json > .bench/parity.log 2>&1
 stamp parity
+# Where a training step's CPU time goes (ops, syncs and the CPU's waits; session 34: under 200 s): before the 30k
+# run, whose 5-minute target it explains, in case the budget ends inside it
+[ -f .bench/train_ops.json ] || python3 scripts/op_counts.py train --data .data/fox2 --warmup-steps 120 --steps 50 \
+  --out .bench/train_ops.json --runs .bench/ops-runs > .bench/train_ops.log 2>&1
+stamp train_ops
 STAGES=(--stages train landmarks localize)
 FOX=(--out .bench/fox --steps "${FOX_STEPS:-30000}" --scene-units posed-colmap-data --data .data/fox2
      --cache-dir .bench/cache-fox)
@@ -57,8 +63,6 @@ python3 scripts/benchmark.py --stages throughput "${FOX[@]}"
 stamp fox_throughput
 python3 scripts/benchmark.py --stages train-speed "${FOX[@]}"
 stamp train_speed
-[ -f .bench/train_ops.json ] || python3 scripts/op_counts.py train --data .data/fox2 --warmup-steps 120 --steps 50 \
-  --out .bench/train_ops.json --runs .bench/ops-runs > .bench/train_ops.log 2>&1
 [ -f .bench/localize_ops.json ] || python3 scripts/op_counts.py localize --config \
   "$(ls .bench/fox/runs/ulfloc/ulfloc/*/config.yml | head -1)" --landmarks .bench/fox/landmarks/kc-gwff.pt \
   --out .bench/localize_ops.json > .bench/localize_ops.log 2>&1
