@@ -126,7 +126,7 @@ def test_sift_keypoints_follow_the_image_at_any_working_size():
     for long_edge in (640, 240):
         xa, da = sift(np.ascontiguousarray(a), long_edge, 2048)
         xb, db = sift(np.ascontiguousarray(b), long_edge, 2048)
-        ia, ib = ratio_matches(da, db, 0.8)
+        ((ia, ib),) = ratio_matches(da, db[None], [len(db)], 0.8)
         shift = xb[ib] - xa[ia]
         assert len(ia) > 50
         assert np.allclose(np.median(shift, axis=0), [5.0, 0.0], atol=0.05), (long_edge, np.median(shift, axis=0))
@@ -174,3 +174,33 @@ def test_the_views_cache_holds_no_gpu_memory(monkeypatch):
     assert refs.features(0) is first and len(pinned) == 1  # from the cache
     refs.features(1), refs.features(2)
     assert list(refs._cache) == [1, 2]  # the least recently used went
+
+
+def test_ratio_matches_of_several_views_at_once_are_each_view_s_own():
+    """Views of different sizes padded into one batch (one with a single descriptor, which matches
+    nothing), in one block and in blocks of 7 rows: the matches of the whole similarity matrix of each view."""
+    import ulfloc_ns.common.blocks as blocks
+
+    g = torch.Generator().manual_seed(5)
+    unit = lambda *s: torch.nn.functional.normalize(torch.randn(*s, generator=g), dim=-1)  # noqa: E731
+    a = unit(60, 16)
+    views = [torch.cat([a[:30] + 0.3 * unit(30, 16), unit(m, 16)]) for m in (10, 25, 0)] + [unit(1, 16)]
+    views = [torch.nn.functional.normalize(v, dim=1) for v in views]
+    expected = []
+    for b in views:  # the whole matrix: mutual nearest neighbours passing the ratio test on distances
+        sim = a @ b.T
+        top_sim, top = sim.topk(min(2, len(b)), dim=1)
+        dist = torch.sqrt((2 - 2 * top_sim).clamp(min=0))
+        ok = len(b) >= 2 and (dist[:, 0] < 0.8 * dist[:, 1]) & (sim.argmax(0)[top[:, 0]] == torch.arange(60))
+        ia = np.flatnonzero(ok.numpy()) if len(b) >= 2 else np.zeros(0, int)
+        expected.append((ia, top[:, 0].numpy()[ia]))
+    padded = torch.nn.utils.rnn.pad_sequence(views, batch_first=True)
+    for block in (None, 7 * padded.shape[0] * padded.shape[1]):
+        old, blocks.BLOCK = blocks.BLOCK, block or blocks.BLOCK
+        try:
+            got = ratio_matches(a, padded, [len(v) for v in views], 0.8)
+        finally:
+            blocks.BLOCK = old
+        assert len(got) == 4 and len(got[3][0]) == 0 and sum(len(ia) for ia, _ in got) > 20
+        for (ia, ib), (ea, eb) in zip(got, expected):
+            assert np.array_equal(ia, ea) and np.array_equal(ib, eb)

@@ -25,13 +25,19 @@ def block_rows(row_elements: int, block: Optional[int] = None) -> int:
 
 
 def similarity_blocks(a: Tensor, b: Tensor, block: Optional[int] = None) -> Iterator[Tuple[slice, Tensor]]:
-    """(rows, a[rows] @ b.T) for consecutive blocks of a's rows, a [N,D] and b [M,D]; each block is
-    written into one reused buffer, valid until the next block is asked for."""
-    step = block_rows(len(b), block)
-    buf = a.new_empty(min(step, len(a)), len(b))
+    """(rows, a[rows] @ b.T) for consecutive blocks of a's rows, a [N,D] and b [M,D], or b [V,M,D] (V sets
+    at once: blocks [V,R,M]); each block is written into one reused buffer, valid until the next block is
+    asked for."""
+    batched = b.dim() == 3
+    step = block_rows(b.shape[:-1].numel(), block)
+    buf = a.new_empty(*b.shape[:-2], min(step, len(a)), b.shape[-2])
+    bt = b.transpose(-1, -2)
     for s in range(0, len(a), step):
         rows = slice(s, min(s + step, len(a)))
-        yield rows, torch.mm(a[rows], b.T, out=buf[: rows.stop - s])
+        if batched:
+            yield rows, torch.bmm(a[rows].expand(len(b), -1, -1), bt, out=buf[:, : rows.stop - s])
+        else:
+            yield rows, torch.mm(a[rows], bt, out=buf[: rows.stop - s])
 
 
 def knn(points: Tensor, queries: Tensor, k: int, exclude_self: bool = False,
@@ -76,15 +82,16 @@ def _knn_tree(points: Tensor, queries: Tensor, k: int, exclude_self: bool) -> Tu
 
 
 class ColumnArgmax:
-    """The largest value of each of M columns over the blocks seen and its first row, as an argmax over
-    the whole matrix would pick it."""
+    """The largest value of each column over the blocks seen and its first row, as an argmax over the
+    whole matrix would pick it: M columns, or V x M of V matrices."""
 
-    def __init__(self, like: Tensor, m: int) -> None:
-        self.max = like.new_full((m,), float("-inf"))
-        self.arg = torch.zeros(m, dtype=torch.long, device=like.device)
+    def __init__(self, like: Tensor, *columns: int) -> None:
+        self.max = like.new_full(columns, float("-inf"))
+        self.arg = torch.zeros(columns, dtype=torch.long, device=like.device)
 
     def update(self, rows: slice, sim: Tensor) -> None:
-        """Takes a block sim [R,M] of rows `rows`; strictly greater, so an earlier block keeps a tie."""
-        m, i = sim.max(dim=0)
+        """Takes a block sim [R,M] (or [V,R,M]) of rows `rows`; strictly greater, so an earlier block
+        keeps a tie."""
+        m, i = sim.max(dim=-2)
         better = m > self.max
         self.max, self.arg = torch.where(better, m, self.max), torch.where(better, i + rows.start, self.arg)

@@ -95,22 +95,34 @@ def sift(image: np.ndarray, long_edge: int, n: int) -> Tuple[np.ndarray, torch.T
     return xy, torch.from_numpy(root).half().float()
 
 
-def ratio_matches(a: torch.Tensor, b: torch.Tensor, ratio: float) -> Tuple[np.ndarray, np.ndarray]:
-    """Mutual nearest neighbours of float32 unit descriptors a [N,D], b [M,D] that pass Lowe's ratio test
-    (the similarities in blocks of rows), read back in one copy (on a GPU each boolean indexing and copy
-    would wait for the device)."""
-    if len(a) < 2 or len(b) < 2:
-        return np.zeros(0, int), np.zeros(0, int)
-    top_sim, top = a.new_empty(len(a), 2), torch.empty(len(a), 2, dtype=torch.long, device=a.device)
-    cols = ColumnArgmax(a, len(b))
+def ratio_matches(a: torch.Tensor, b: torch.Tensor, counts: Sequence[int], ratio: float
+                  ) -> List[Tuple[np.ndarray, np.ndarray]]:
+    """Mutual nearest neighbours of float32 unit descriptors a [N,D] and those of each of V views, b
+    [V,M,D] (view v's first counts[v] rows; padding after), that pass Lowe's ratio test: (indices into a,
+    indices into view v's rows) per view. All views at once (the similarities in blocks of rows, padded
+    columns never chosen), read back in one copy: on a GPU each boolean indexing and copy would wait for
+    the device, and each op of a view's own pass is a launch issued while holding the GIL."""
+    none = (np.zeros(0, int), np.zeros(0, int))
+    if len(a) < 2 or len(b) == 0:
+        return [none] * len(b)
+    V, M = b.shape[:2]
+    padded = None if min(counts) == M else to_device(torch.arange(M) >= torch.tensor(counts)[:, None], a.device)[:, None]
+    top_sim, top = a.new_empty(V, len(a), 2), torch.empty(V, len(a), 2, dtype=torch.long, device=a.device)
+    cols = ColumnArgmax(a, V, M)
     for rows, sim in similarity_blocks(a, b):
-        torch.topk(sim, 2, dim=1, out=(top_sim[rows], top[rows]))  # into the rows: no copies after
+        if padded is not None:
+            sim.masked_fill_(padded, float("-inf"))
+        torch.topk(sim, 2, dim=2, out=(top_sim[:, rows], top[:, rows]))  # into the rows: no copies after
         cols.update(rows, sim)
     dist = torch.sqrt((2 - 2 * top_sim).clamp(min=0))
-    keep = (dist[:, 0] < ratio * dist[:, 1]) & (cols.arg[top[:, 0]] == torch.arange(len(a), device=a.device))
-    keep, ib = torch.stack([keep.long(), top[:, 0]]).cpu().numpy()
-    ia = np.flatnonzero(keep)
-    return ia, ib[ia]
+    first = top[..., 0]
+    keep = (dist[..., 0] < ratio * dist[..., 1]) & (torch.gather(cols.arg, 1, first) == torch.arange(len(a), device=a.device))
+    keep, ib = torch.stack([keep.long(), first]).cpu().numpy()
+    out = []
+    for v, c in enumerate(counts):
+        ia = np.flatnonzero(keep[v]) if c >= 2 else np.zeros(0, int)
+        out.append((ia, ib[v, ia]))
+    return out
 
 
 @dataclass
@@ -190,22 +202,20 @@ class References:
     def match(self, pose: np.ndarray, query: Tuple[np.ndarray, torch.Tensor]) -> ViewMatches:
         """Matches of a query's `query_features` with the `views` training views nearest `pose` (dataset w2c)."""
         xq_all, dq = query
-        xq, xr, ref, poses, Ks, names = [], [], [], [], [], []
-        for i in self.nearest(pose, self.cfg.views):
-            feats = self.features(i)
-            if feats is None:
-                continue
-            xt, dt, Kt = feats
-            iq, it = ratio_matches(dq, to_device(dt, self.device), self.cfg.ratio)
+        found = [(i, f) for i in self.nearest(pose, self.cfg.views) if (f := self.features(i)) is not None]
+        if not found:
+            return ViewMatches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, int), np.zeros((0, 4, 4)), np.zeros((0, 3, 3)), [])
+        # the views' descriptors padded into one [V,M,128] on the host, copied over at once
+        descs = to_device(torch.nn.utils.rnn.pad_sequence([f[1] for _, f in found], batch_first=True), self.device)
+        pairs = ratio_matches(dq, descs, [len(f[1]) for _, f in found], self.cfg.ratio)
+        xq, xr, ref = [], [], []
+        for k, ((_, (xt, _, _)), (iq, it)) in enumerate(zip(found, pairs)):
             xq.append(xq_all[iq])
             xr.append(xt[it])
-            ref.append(np.full(len(iq), len(names)))
-            poses.append(self.views[i].gt_w2c)
-            Ks.append(Kt)
-            names.append(self.views[i].name)
-        if not names:
-            return ViewMatches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, int), np.zeros((0, 4, 4)), np.zeros((0, 3, 3)), [])
-        return ViewMatches(np.concatenate(xq), np.concatenate(xr), np.concatenate(ref), np.stack(poses), np.stack(Ks), names)
+            ref.append(np.full(len(iq), k))
+        return ViewMatches(np.concatenate(xq), np.concatenate(xr), np.concatenate(ref),
+                           np.stack([self.views[i].gt_w2c for i, _ in found]), np.stack([f[2] for _, f in found]),
+                           [self.views[i].name for i, _ in found])
 
     def refine(self, pose: np.ndarray, query: Tuple[np.ndarray, torch.Tensor], K: np.ndarray, W: int, H: int
                ) -> Tuple[np.ndarray, dict]:
