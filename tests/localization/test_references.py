@@ -162,16 +162,15 @@ class _View:
         return self.image, K
 
 
-def test_the_views_cache_holds_no_gpu_memory(monkeypatch):
-    """With a GPU for matching, cached training-view descriptors stay in (pinned) host memory: each query
-    copies its views' over, and 4 processes of 64 cached views no longer hold 256 MiB of GPU memory."""
-    pinned = []
-    monkeypatch.setattr(torch.Tensor, "pin_memory", lambda t: pinned.append(t) or t)  # no CUDA here
+def test_the_views_cache_holds_no_gpu_memory():
+    """With a GPU for matching, cached training-view descriptors stay in host memory (a query's views go
+    over together), so 4 processes of 64 cached views no longer hold 256 MiB of GPU memory; no CUDA call
+    is made here."""
     image = np.random.default_rng(0).integers(0, 255, (H, W, 3), dtype=np.uint8)
     refs = References([_View(camera([x, 0, 0]), image) for x in (0.0, 0.5, 1.0)], ReferenceConfig(cache_views=2), "cuda")
     first = refs.features(0)
-    assert first[1].device.type == "cpu" and first[1] is pinned[0] and len(first[1]) > 100
-    assert refs.features(0) is first and len(pinned) == 1  # from the cache
+    assert first[1].device.type == "cpu" and len(first[1]) > 100
+    assert refs.features(0) is first  # from the cache
     refs.features(1), refs.features(2)
     assert list(refs._cache) == [1, 2]  # the least recently used went
 

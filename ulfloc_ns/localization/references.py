@@ -175,8 +175,8 @@ class References:
         return [int(i) for i in np.argsort(d / max(np.median(d), 1e-12) + angle / 30)[:n]]
 
     def features(self, i: int) -> Optional[Tuple[np.ndarray, torch.Tensor, np.ndarray]]:
-        """View i's keypoints [N,2], descriptors [N,128] (in host memory, pinned for a GPU: `match` copies
-        them over without waiting) and pinhole K [3,3]; None if its image is unreadable."""
+        """View i's keypoints [N,2], descriptors [N,128] (in host memory: `match` copies a query's views
+        to the device together) and pinhole K [3,3]; None if its image is unreadable."""
         with self._lock:
             if i in self._cache:
                 self._cache.move_to_end(i)
@@ -184,7 +184,7 @@ class References:
         try:
             image, K = self.views[i].load()
             xy, desc = sift(image, self.cfg.long_edge, self.cfg.features)
-            feats = (xy, desc.pin_memory() if self.device.type == "cuda" else desc, K)
+            feats = (xy, desc, K)
         except UserError:
             feats = None
         with self._lock:
@@ -205,7 +205,7 @@ class References:
         found = [(i, f) for i in self.nearest(pose, self.cfg.views) if (f := self.features(i)) is not None]
         if not found:
             return ViewMatches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, int), np.zeros((0, 4, 4)), np.zeros((0, 3, 3)), [])
-        # the views' descriptors padded into one [V,M,128] on the host, copied over at once
+        # the views' descriptors padded into one [V,M,128] on the host, copied over at once without waiting
         descs = to_device(torch.nn.utils.rnn.pad_sequence([f[1] for _, f in found], batch_first=True), self.device)
         pairs = ratio_matches(dq, descs, [len(f[1]) for _, f in found], self.cfg.ratio)
         xq, xr, ref = [], [], []
