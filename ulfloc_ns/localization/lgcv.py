@@ -27,22 +27,17 @@ def lgcv(x: Tensor, y: Tensor, k: int = 8, tau_a: float = 0.9659, tau_s: float =
     nbr = knn(x, x, k, exclude_self=True)[1]  # [M,k]
     j, kk = torch.triu_indices(k, k, offset=1, device=x.device)
     a, b = nbr[:, j], nbr[:, kk]  # [M,P]
-
-    def sides(p: Tensor):
-        u, v = p[a] - p[:, None], p[b] - p[:, None]  # [M,P,2]
-        return u, v, u.norm(dim=-1), v.norm(dim=-1), (p[b] - p[a]).norm(dim=-1)
-
-    ux, vx, lux, lvx, lwx = sides(x)
-    uy, vy, luy, lvy, lwy = sides(y)
+    # query and render side by side ([2,...]): every test below runs once for both
+    p = torch.stack([x, y])  # [2,M,2]
+    u, v = p[:, a] - p[:, :, None], p[:, b] - p[:, :, None]  # [2,M,P,2]
+    lu, lv, lw = u.norm(dim=-1), v.norm(dim=-1), (p[:, b] - p[:, a]).norm(dim=-1)  # [2,M,P]
     eps = 1e-9
-    valid = (lux > eps) & (lvx > eps) & (lwx > eps) & (luy > eps) & (lvy > eps) & (lwy > eps)
-    valid &= (lux <= radius) & (lvx <= radius)
-    cos_x = (ux * vx).sum(-1) / (lux * lvx).clamp_min(eps)
-    cos_y = (uy * vy).sum(-1) / (luy * lvy).clamp_min(eps)
-    angle_ok = (cos_x - cos_y).abs() < 1 - tau_a
-    cross = lambda u, v: u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]  # noqa: E731
-    orient_ok = torch.sign(cross(ux, vx)) == torch.sign(cross(uy, vy))
-    r = torch.stack([luy / lux.clamp_min(eps), lvy / lvx.clamp_min(eps), lwy / lwx.clamp_min(eps)], -1)
+    valid = ((lu > eps) & (lv > eps) & (lw > eps)).all(0) & (lu[0] <= radius) & (lv[0] <= radius)
+    cos = (u * v).sum(-1) / (lu * lv).clamp_min(eps)
+    angle_ok = (cos[0] - cos[1]).abs() < 1 - tau_a
+    orient = torch.sign(u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0])
+    orient_ok = orient[0] == orient[1]
+    r = torch.stack([lu[1] / lu[0].clamp_min(eps), lv[1] / lv[0].clamp_min(eps), lw[1] / lw[0].clamp_min(eps)], -1)
     mean_r = r.mean(-1, keepdim=True)
     spread = (r[..., [0, 0, 1]] - r[..., [1, 2, 2]]).abs().amax(-1)
     scale_ok = (spread < tau_s * mean_r[..., 0]) & (r > 1 / max_scale).all(-1) & (r < max_scale).all(-1)
