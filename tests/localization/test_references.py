@@ -203,3 +203,6 @@ def test_ratio_matches_of_several_views_at_once_are_each_view_s_own():
         assert len(got) == 4 and len(got[3][0]) == 0 and sum(len(ia) for ia, _ in got) > 20
         for (ia, ib), (ea, eb) in zip(got, expected):
             assert np.array_equal(ia, ea) and np.array_equal(ib, eb)
+    for few in ([unit(1, 16)], [torch.zeros(0, 16), unit(1, 16)]):  # no view with two descriptors: no matches
+        got = ratio_matches(a, torch.nn.utils.rnn.pad_sequence(few, batch_first=True), [len(v) for v in few], 0.8)
+        assert [len(ia) for ia, _ in got] == [0] * len(few)

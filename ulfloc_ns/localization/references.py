@@ -103,7 +103,7 @@ def ratio_matches(a: torch.Tensor, b: torch.Tensor, counts: Sequence[int], ratio
     columns never chosen), read back in one copy: on a GPU each boolean indexing and copy would wait for
     the device, and each op of a view's own pass is a launch issued while holding the GIL."""
     none = (np.zeros(0, int), np.zeros(0, int))
-    if len(a) < 2 or len(b) == 0:
+    if len(a) < 2 or b.shape[1] < 2:  # no view has two descriptors (or there is no view)
         return [none] * len(b)
     V, M = b.shape[:2]
     padded = None if min(counts) == M else to_device(torch.arange(M) >= torch.tensor(counts)[:, None], a.device)[:, None]
