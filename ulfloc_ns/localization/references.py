@@ -205,9 +205,13 @@ class References:
         found = [(i, f) for i in self.nearest(pose, self.cfg.views) if (f := self.features(i)) is not None]
         if not found:
             return ViewMatches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, int), np.zeros((0, 4, 4)), np.zeros((0, 3, 3)), [])
-        # the views' descriptors padded into one [V,M,128] on the host, copied over at once without waiting
-        descs = to_device(torch.nn.utils.rnn.pad_sequence([f[1] for _, f in found], batch_first=True), self.device)
-        pairs = ratio_matches(dq, descs, [len(f[1]) for _, f in found], self.cfg.ratio)
+        # the views' descriptors padded into one [V,M,128] on the host (pinned for a GPU: copied over at
+        # once, without waiting)
+        counts = [len(f[1]) for _, f in found]
+        descs = torch.zeros(len(found), max(counts), dq.shape[1], pin_memory=self.device.type == "cuda")
+        for k, (_, f) in enumerate(found):
+            descs[k, : counts[k]] = f[1]
+        pairs = ratio_matches(dq, to_device(descs, self.device), counts, self.cfg.ratio)
         xq, xr, ref = [], [], []
         for k, ((_, (xt, _, _)), (iq, it)) in enumerate(zip(found, pairs)):
             xq.append(xq_all[iq])
