@@ -12,8 +12,8 @@ Departures from `SplatfactoModel` (nerfstudio 1.1.5), and why:
 - Bilateral grid and crop-box rendering of splatfacto are not supported (not needed for localization).
 - The training step avoids host syncs and small ops that splatfacto's makes (the same values): gsplat's
   running statistics accumulated densely (`DenseStatsStrategy`), a training view's K and size
-  remembered, training PSNR without torchmetrics' stateful metric. On a GPU the loop is bound
-  by the CPU's issuing of kernels (session 28: the GPU busy a fifth of the time).
+  remembered, training PSNR without torchmetrics' stateful metric and only at logging steps. On a GPU
+  the loop is bound by the CPU's issuing of kernels (session 28: the GPU busy a fifth of the time).
 """
 
 from __future__ import annotations
@@ -66,6 +66,12 @@ class _NoLPIPS(torch.nn.Module):
         return torch.tensor(float("nan"))
 
 
+def _over_cameras(x: Tensor, reduce) -> Tensor:
+    """[C,N] -> [N] by `reduce` over the cameras; a training step's one camera is its row as it is (no
+    reduction kernel: the same values)."""
+    return x[0] if len(x) == 1 else reduce(x, 0)
+
+
 @dataclass
 class DenseStatsStrategy(DefaultStrategy):
     """gsplat's DefaultStrategy with its running statistics (image-plane gradient norms, visibility
@@ -86,10 +92,10 @@ class DenseStatsStrategy(DefaultStrategy):
                 state[key] = torch.zeros(len(params["means"]), device=grads.device)
         sel = (info["radii"] > 0.0).all(dim=-1)  # [C,N]
         norms = torch.linalg.vector_norm(grads * self._pixel_scale(info, grads.device), dim=-1)  # [C,N]
-        state["grad2d"] += torch.where(sel, norms, 0.0).sum(0)
-        state["count"] += sel.sum(0)
+        state["grad2d"] += _over_cameras(torch.where(sel, norms, 0.0), torch.sum)
+        state["count"] += _over_cameras(sel, torch.sum)
         if self.refine_scale2d_stop_iter > 0:  # the largest over the cameras (gsplat: the last one written)
-            radii = torch.where(sel, info["radii"].max(dim=-1).values, 0).amax(0)
+            radii = _over_cameras(torch.where(sel, info["radii"].max(dim=-1).values, 0), torch.amax)
             torch.maximum(state["radii"], radii / float(max(info["width"], info["height"])), out=state["radii"])
 
     def _pixel_scale(self, info: Dict[str, Any], device: torch.device) -> Tensor:
@@ -147,6 +153,10 @@ class UlflocModel(SplatfactoModel):
         self._views: Dict[Tuple[int, float], Tuple[Tensor, int, int]] = {}  # (training view, scale) -> K, W, H
         self._viewmats: Dict[int, Tensor] = {}  # training view -> w2c
         self._gt_memo: Optional[Tuple[Tensor, Tensor, Tensor]] = None  # the last (image, background, gt)
+        self._zero: Optional[Tensor] = None  # the zero scale-regularisation term, on the model's device
+        # Whether this training step's metrics are logged (`UlflocTrainer` sets it before each step):
+        # nerfstudio writes them at logging steps only, and only those steps compute them.
+        self.log_metrics = True
         self.strategy = DenseStatsStrategy(
             prune_opa=self.config.cull_alpha_thresh,
             grow_grad2d=self.config.densify_grad_thresh,
@@ -250,17 +260,22 @@ class UlflocModel(SplatfactoModel):
             gt_img, pred_img = gt_img * mask, pred_img * mask
         l1 = torch.abs(gt_img - pred_img).mean()
         simloss = 1 - self.ssim(gt_img.permute(2, 0, 1)[None, ...], pred_img.permute(2, 0, 1)[None, ...])
+        if self._zero is None or self._zero.device != self.device:
+            self._zero = torch.zeros((), device=self.device)
         loss_dict = {"main_loss": (1 - self.config.ssim_lambda) * l1 + self.config.ssim_lambda * simloss,
-                     "scale_reg": torch.zeros((), device=self.device)}
+                     "scale_reg": self._zero}
         if self.training:
             self.camera_optimizer.get_loss_dict(loss_dict)
         return loss_dict
 
     def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
-        """In training (logged every few steps, computed every step) PSNR directly, not through
-        torchmetrics' stateful metric (some 40 ops a step), and outside autograd; evaluation as splatfacto's."""
+        """In training PSNR directly, not through torchmetrics' stateful metric (some 40 ops a step), outside
+        autograd, and only at the steps whose metrics are logged (`log_metrics`; the others get the
+        Gaussian count alone); evaluation as splatfacto's."""
         if not self.training or self.config.color_corrected_metrics:
             return super().get_metrics_dict(outputs, batch)
+        if not self.log_metrics:
+            return {"gaussian_count": self.num_points}
         gt = self._gt_rgb(batch["image"], outputs["background"])
         with torch.no_grad():
             psnr = -10 * torch.log10(torch.nn.functional.mse_loss(outputs["rgb"], gt))

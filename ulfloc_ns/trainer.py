@@ -1,4 +1,5 @@
-"""The `ulfloc` trainer: nerfstudio's Trainer, whose event writers get the per-step scalars at logging steps.
+"""The `ulfloc` trainer: nerfstudio's Trainer, whose event writers get the per-step scalars at logging
+steps, and whose model computes its training metrics at those steps only.
 
 At every step nerfstudio's loop stores the iteration time and the rays per second (running means over
 the last `max_buffer_size` steps), the ETA and each scheduled learning rate, and writes its store out:
@@ -6,7 +7,8 @@ the last `max_buffer_size` steps), the ETA and each scheduled learning rate, and
 protobuf: nerfstudio pins protobuf <= 3.20.3), and wandb and comet send them. Those scalars now reach
 the event writers at nerfstudio's logging steps (every `steps_per_log`), where the losses are written:
 4.6 records a step -> 1.0 (docs/benchmarks.md, session 36). The console table and the viewer read
-nerfstudio's running means, not the writers, and are unchanged.
+nerfstudio's running means, not the writers, and are unchanged. The training metrics (PSNR), which the
+loop writes only at logging steps, were computed at every step; the model now gets `log_metrics` first.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from typing import Literal
 
 from nerfstudio.engine.trainer import Trainer
 from nerfstudio.utils import writer
+from nerfstudio.utils.misc import step_check
 
 _PER_STEP = frozenset(e.value for e in (writer.EventName.ITER_TRAIN_TIME, writer.EventName.TRAIN_RAYS_PER_SEC,
                                         writer.EventName.ETA))
@@ -27,14 +30,14 @@ def _per_step(name: str) -> bool:
 
 def scalars_at_log_steps(event_writer: writer.Writer, steps_per_log: int) -> None:
     """Makes `event_writer` skip the per-step scalars at steps that are not logging steps (multiples of
-    `steps_per_log`, as nerfstudio's `step_check`). The writer keeps its class (`training` looks for
+    `steps_per_log`, by nerfstudio's `step_check`). The writer keeps its class (`training` looks for
     TensorboardWriter to close it); a second call changes nothing."""
     inner = event_writer.write_scalar
     if getattr(inner, "at_log_steps", False):
         return
 
     def write_scalar(name: str, scalar, step: int) -> None:
-        if step % steps_per_log == 0 or not _per_step(name):
+        if step_check(step, steps_per_log, run_at_zero=True) or not _per_step(name):
             inner(name, scalar, step)
 
     write_scalar.at_log_steps = True  # type: ignore[attr-defined]
@@ -49,3 +52,7 @@ class UlflocTrainer(Trainer):
         for w in writer.EVENT_WRITERS:
             if not isinstance(w, writer.LocalWriter):
                 scalars_at_log_steps(w, self.config.logging.steps_per_log)
+
+    def train_iteration(self, step: int):
+        self.pipeline.model.log_metrics = step_check(step, self.config.logging.steps_per_log, run_at_zero=True)
+        return super().train_iteration(step)
