@@ -53,6 +53,15 @@ class UlflocTrainer(Trainer):
             if not isinstance(w, writer.LocalWriter):
                 scalars_at_log_steps(w, self.config.logging.steps_per_log)
 
+    def _after_train(self) -> None:
+        """nerfstudio's end of training (the last checkpoint and events), then tensorboard's file flushed:
+        its writer thread writes through a buffer, so the last records (the total training time) could
+        be missing from the file after `train()` returned, until the process ended."""
+        super()._after_train()
+        for w in writer.EVENT_WRITERS:
+            if isinstance(w, writer.TensorboardWriter):
+                w.tb_writer.flush()
+
     def train_iteration(self, step: int):
         self.pipeline.model.log_metrics = step_check(step, self.config.logging.steps_per_log, run_at_zero=True)
         return super().train_iteration(step)
