@@ -225,3 +225,29 @@ def test_streams_give_each_worker_a_cuda_stream_drained_per_query(monkeypatch):
     seen.clear()
     list(localized(OnCuda(), qs, workers=3, read_ahead=1, streams=False))  # the default stream
     assert not seen
+
+
+@pytest.mark.parametrize("workers", [1, 3])
+def test_blas_runs_on_one_thread_while_queries_run(workers):
+    """NumPy's BLAS threads are limited to one inside the query loop (serial and pipelined; its idle
+    threads spin after each small call) and restored when the loop ends."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    from ulfloc_ns.localization.run import localized
+
+    def blas_threads():
+        return [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]
+
+    class Recording(StubLocalizer):
+        def localize(self, q):
+            seen.append(blas_threads())
+            return super().localize(q)
+
+    seen = []
+    with threadpool_limits(limits=2, user_api="blas"):  # this machine's own number may be 1
+        before = blas_threads()
+        assert max(before) == 2  # NumPy's OpenBLAS is there to limit
+        results = list(localized(Recording(), queries(4), workers=workers, read_ahead=0 if workers == 1 else 2))
+        assert blas_threads() == before
+    assert [r.name for r in results] == [f"q{i}" for i in range(4)]
+    assert seen and all(set(s) == {1} for s in seen)

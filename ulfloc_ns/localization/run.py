@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Callable, Deque, Dict, Iterable, Iterator, List, Optional, Sequence
 
 import torch
+from threadpoolctl import threadpool_limits
 
 from ..common.errors import UserError
 from ..common.poses import write_poses
@@ -157,8 +158,25 @@ def localized(localizer, queries: Iterable[Query], workers: int = 1, read_ahead:
     `readers` threads read the images (default one per worker, up to `READERS`), each query's as soon as
     it is queued.
     Each query's result is the serial loop's (to rounding, with batches): the localizer keeps no state
-    between queries. At most `workers + read_ahead` images are in memory."""
+    between queries. At most `workers + read_ahead` images are in memory. BLAS runs on one thread
+    meanwhile (`one_blas_thread`)."""
     check_pipeline(streams, batch)
+    with one_blas_thread():
+        yield from _localized(localizer, queries, workers, read_ahead, streams, batch, readers)
+
+
+def one_blas_thread():
+    """A context in which NumPy's and SciPy's BLAS (OpenBLAS) use one thread (threadpoolctl; process-wide).
+    A query's linear algebra is a few 3x3 to 7x7 inverses and solves and triangulation's 4-column SVDs,
+    too small to gain from threads, and after each threaded call OpenBLAS's idle threads spin for about
+    0.1 s each: on a 2-core CPU the reference-view stage took 135 to 143 ms of CPU time per fox x2 query
+    with them and 105 without (70 to 73 and 69 ms of wall time), poses unchanged (docs/benchmarks.md,
+    session 37). A GPU host's 16 cores give each process 15 such threads."""
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+def _localized(localizer, queries: Iterable[Query], workers: int, read_ahead: int, streams: bool, batch: int,
+               readers: Optional[int]) -> Iterator[QueryResult]:
     if workers <= 1 and read_ahead <= 0:
         yield from (localizer.localize(q) for q in queries)
         return
