@@ -92,7 +92,9 @@ def sift(image: np.ndarray, long_edge: int, n: int) -> Tuple[np.ndarray, torch.T
     # OpenCV's centres at 0; KeyPoint_convert reads the points in C (a Python loop held the GIL 0.7 ms for 1,900)
     xy = (cv2.KeyPoint_convert(kps).astype(np.float64) + 0.5) * np.array([W / size[0], H / size[1]])
     root = np.sqrt(desc / np.maximum(desc.sum(1, keepdims=True), 1e-12))
-    return xy, torch.from_numpy(root).half().float()
+    # rounded in NumPy (torch's rounding, to the bit): a torch op of this size runs on its intra-op threads,
+    # which then spin idle for milliseconds each, cores a GPU host's localizing processes need
+    return xy, torch.from_numpy(root.astype(np.float16).astype(np.float32))
 
 
 def ratio_matches(a: torch.Tensor, b: torch.Tensor, counts: Sequence[int], ratio: float
@@ -206,11 +208,13 @@ class References:
         if not found:
             return ViewMatches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, int), np.zeros((0, 4, 4)), np.zeros((0, 3, 3)), [])
         # the views' descriptors padded into one [V,M,128] on the host (pinned for a GPU: copied over at
-        # once, without waiting)
+        # once, without waiting), filled by NumPy (no torch op on the host: see `sift`)
         counts = [len(f[1]) for _, f in found]
-        descs = torch.zeros(len(found), max(counts), dq.shape[1], pin_memory=self.device.type == "cuda")
+        descs = torch.empty(len(found), max(counts), dq.shape[1], pin_memory=self.device.type == "cuda")
+        host = descs.numpy()
         for k, (_, f) in enumerate(found):
-            descs[k, : counts[k]] = f[1]
+            host[k, : counts[k]] = f[1].numpy()
+            host[k, counts[k]:] = 0.0
         pairs = ratio_matches(dq, to_device(descs, self.device), counts, self.cfg.ratio)
         xq, xr, ref = [], [], []
         for k, ((_, (xt, _, _)), (iq, it)) in enumerate(zip(found, pairs)):
