@@ -170,8 +170,8 @@ def one_blas_thread():
     A query's linear algebra is a few 3x3 to 7x7 inverses and solves and triangulation's 4-column SVDs,
     too small to gain from threads, and after each threaded call OpenBLAS's idle threads spin for about
     0.1 s each: on a 2-core CPU the reference-view stage took 135 to 143 ms of CPU time per fox x2 query
-    with them and 105 without (70 to 73 and 69 ms of wall time), poses unchanged (docs/benchmarks.md,
-    session 37). A GPU host's 16 cores give each process 15 such threads."""
+    with them and 105 without (70 to 73 and 69 ms of wall time), poses unchanged; with both cores busy
+    the spinning threads gave way and the wall time was the same (docs/benchmarks.md, session 37)."""
     return threadpool_limits(limits=1, user_api="blas")
 
 
