@@ -19,7 +19,7 @@ Departures from `SplatfactoModel` (nerfstudio 1.1.5), and why:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Literal, Optional, Tuple, Type, Union
+from typing import Any, Callable, Dict, List, Literal, Optional, Tuple, Type, Union
 
 import torch
 from gsplat.strategy import DefaultStrategy
@@ -66,7 +66,7 @@ class _NoLPIPS(torch.nn.Module):
         return torch.tensor(float("nan"))
 
 
-def _over_cameras(x: Tensor, reduce) -> Tensor:
+def _over_cameras(x: Tensor, reduce: Callable[..., Tensor]) -> Tensor:
     """[C,N] -> [N] by `reduce` over the cameras; a training step's one camera is its row as it is (no
     reduction kernel: the same values)."""
     return x[0] if len(x) == 1 else reduce(x, 0)

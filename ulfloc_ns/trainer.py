@@ -55,13 +55,14 @@ class UlflocTrainer(Trainer):
 
     def _after_train(self) -> None:
         """nerfstudio's end of training (the last checkpoint and events), then tensorboard's file flushed:
-        its writer thread writes through a buffer, so the last records (the total training time) could
-        be missing from the file after `train()` returned, until the process ended."""
+        its writer thread could still hold queued records (the total training time) when `train()`
+        returned, missing from the file until the process ended."""
         super()._after_train()
         for w in writer.EVENT_WRITERS:
             if isinstance(w, writer.TensorboardWriter):
                 w.tb_writer.flush()
 
     def train_iteration(self, step: int):
+        """nerfstudio's iteration, the model told first whether this step's metrics are logged."""
         self.pipeline.model.log_metrics = step_check(step, self.config.logging.steps_per_log, run_at_zero=True)
         return super().train_iteration(step)

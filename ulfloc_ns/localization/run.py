@@ -165,8 +165,9 @@ def localized(localizer, queries: Iterable[Query], workers: int = 1, read_ahead:
         yield from _localized(localizer, queries, workers, read_ahead, streams, batch, readers)
 
 
-def one_blas_thread():
-    """A context in which NumPy's and SciPy's BLAS (OpenBLAS) use one thread (threadpoolctl; process-wide).
+def one_blas_thread() -> threadpool_limits:
+    """A context in which NumPy's and SciPy's BLAS (OpenBLAS here) use one thread (threadpoolctl;
+    process-wide).
     A query's linear algebra is a few 3x3 to 7x7 inverses and solves and triangulation's 4-column SVDs,
     too small to gain from threads, and after each threaded call OpenBLAS's idle threads spin for about
     0.1 s each: on a 2-core CPU the reference-view stage took 135 to 143 ms of CPU time per fox x2 query
